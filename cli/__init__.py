@@ -1,0 +1,1 @@
+"""The groupmatch command-line app (installed as ``groupmatch_cli``)."""

@@ -1,0 +1,224 @@
+"""The ``groupmatch`` command: a thin click layer over the library's stage functions.
+
+Every GroupmatchError becomes one line on stderr and its exit code (2 for bad input); no traceback.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from groupmatch.errors import GroupmatchError
+
+logger = logging.getLogger("groupmatch")
+
+
+def _setup_logging(verbose: bool = False) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("groupmatch: %(message)s"))
+    logger.handlers[:] = [handler]
+    logger.setLevel(logging.DEBUG if verbose else logging.INFO)
+    logger.propagate = False
+
+
+def friendly_errors(func):
+    """Turn the library's errors into one-line messages and exit codes."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        _setup_logging()
+        try:
+            return func(*args, **kwargs)
+        except GroupmatchError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(exc.exit_code)
+        except KeyboardInterrupt:
+            click.echo("interrupted: rerun the same command to resume", err=True)
+            sys.exit(130)
+
+    return wrapper
+
+
+def _size(value: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not WIDTHxHEIGHT, e.g. 640x480") from None
+    if w < 16 or h < 16:
+        raise click.BadParameter("width and height must be at least 16 pixels")
+    return w, h
+
+
+@click.group()
+@click.version_option(package_name="groupmatch")
+def main() -> None:
+    """Groupwise multi-view matching (CoMatcher) from photos to COLMAP reconstructions."""
+
+
+def _overrides(**values) -> dict:
+    """Nested config overrides from flags; ``None`` means the flag was not given."""
+    out: dict = {}
+    for dotted, value in values.items():
+        if value is None:
+            continue
+        section, _, key = dotted.partition("__")
+        if key:
+            out.setdefault(section, {})[key] = value
+        else:
+            out[section] = value
+    return out
+
+
+FEATURES = click.Choice(["disk", "sift"])
+
+
+@main.command()
+@click.argument("images", type=click.Path(path_type=Path))
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--config", "config_path", type=click.Path(path_type=Path), help="YAML preset.")
+@click.option("--features", type=FEATURES, help="Local features (default disk).")
+@click.option("--max-keypoints", type=int, help="Keypoints per image.")
+@click.option("--resize-max", type=int, help="Longest image side for feature extraction.")
+@click.option("--matcher", type=click.Choice(["comatcher", "lightglue", "nn"]))
+@click.option("--pairs", type=click.Choice(["retrieval", "exhaustive"]), help="Which pairs.")
+@click.option("--camera-model", help="COLMAP camera model of one known, shared camera.")
+@click.option("--camera-params", help='Its parameters in COLMAP\'s order, e.g. "f,cx,cy".')
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]))
+@click.option("--seed", type=int)
+@click.option("--overwrite", is_flag=True, help="Replace groupmatch's files in OUT and start over.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@friendly_errors
+def reconstruct(
+    images,
+    out,
+    config_path,
+    features,
+    max_keypoints,
+    resize_max,
+    matcher,
+    pairs,
+    camera_model,
+    camera_params,
+    device,
+    seed,
+    overwrite,
+    quiet,
+):
+    """Reconstruct the photos in IMAGES into OUT (resumes a stopped run)."""
+    from groupmatch.config import load_config
+    from groupmatch.pipeline import reconstruct as run
+
+    config = load_config(
+        config_path,
+        _overrides(
+            features__type=features,
+            features__max_keypoints=max_keypoints,
+            features__resize_max=resize_max,
+            matcher__type=matcher,
+            pairs__mode=pairs,
+            camera__model=camera_model,
+            camera__params=camera_params,
+            device=device,
+            seed=seed,
+        ),
+    )
+    summary = run(images, out, config, overwrite=overwrite, progress=not quiet)
+    click.echo(
+        f"registered {summary['registered']}/{summary['total']} images, "
+        f"{summary['num_points3D']} points, track length {summary['mean_track_length']:.2f}, "
+        f"{summary['pairs']} pairs, {summary['num_models']} model(s) in {out / 'sparse'}"
+    )
+
+
+@main.command()
+@click.argument("images", type=click.Path(path_type=Path))
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--features", type=FEATURES, default="disk", show_default=True)
+@click.option("--max-keypoints", type=int)
+@click.option("--resize-max", type=int)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option("--quiet", is_flag=True)
+@friendly_errors
+def extract(images, out, features, max_keypoints, resize_max, device, quiet):
+    """Extract local features of IMAGES into OUT/features.h5 only."""
+    from groupmatch.config import load_config
+    from groupmatch.features import extract as run
+
+    conf = load_config(
+        None,
+        _overrides(
+            features__type=features,
+            features__max_keypoints=max_keypoints,
+            features__resize_max=resize_max,
+        ),
+    ).features
+    out.mkdir(parents=True, exist_ok=True)
+    path, names, skipped = run(
+        images, out / "features.h5", vars(conf), device=device, progress=not quiet
+    )
+    click.echo(f"{len(names)} images in {path}" + (f", {len(skipped)} skipped" if skipped else ""))
+
+
+@main.command()
+@click.argument("model", type=click.Path(path_type=Path))
+@click.option("--gt", required=True, type=click.Path(path_type=Path), help="Ground-truth model.")
+@click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
+@friendly_errors
+def evaluate(model, gt, as_json):
+    """Compare the COLMAP model in MODEL with the ground truth in GT."""
+    from groupmatch.evaluate import evaluate as run
+
+    metrics = run(model, gt)
+    if as_json:
+        click.echo(json.dumps(metrics, indent=2))
+        return
+    click.echo(
+        f"registered {metrics['registered']}/{metrics['total']}, "
+        f"rotation error median {metrics['rot_err_median_deg']:.3f} deg "
+        f"(max {metrics['rot_err_max_deg']:.3f}), "
+        f"centre error {metrics['center_err_median']:.4f}, "
+        f"AUC@5/10/20 {metrics['auc5']:.1f}/{metrics['auc10']:.1f}/{metrics['auc20']:.1f}"
+    )
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--images", "num_images", type=click.IntRange(min=1), default=20, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--preset",
+    type=click.Choice(["easy", "occluded", "repetitive"]),
+    default="easy",
+    show_default=True,
+)
+@click.option(
+    "--textures", type=click.Path(path_type=Path), help="Folder of photos to texture with."
+)
+@click.option("--size", default="640x480", show_default=True, help="WIDTHxHEIGHT")
+@friendly_errors
+def synth(out, num_images, seed, preset, textures, size):
+    """Render a synthetic scene with ground truth into OUT."""
+    from groupmatch.synthetic import synthesize
+
+    try:
+        width, height = _size(size)
+    except click.BadParameter as exc:
+        raise GroupmatchError(f"--size: {exc.message}") from None
+    synthesize(
+        out,
+        num_images=num_images,
+        seed=seed,
+        preset=preset,
+        textures=textures,
+        size=(width, height),
+    )
+    click.echo(f"{num_images} images in {out / 'images'}, ground truth in {out / 'gt'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+"""The verification stage: cameras, keypoints and matches into a COLMAP database, with seeded
+two-view geometric verification (pycolmap).
+
+Cameras: ``--camera-model`` with ``--camera-params`` sets one known camera shared by all images
+(kept fixed by the mapper); otherwise each image gets COLMAP's guess from its EXIF focal length
+(or 1.2 x the longest side without EXIF), and images of the same size and EXIF focal share a camera.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from .errors import GroupmatchError
+from .io import read_features, read_matches
+
+pycolmap.logging.minloglevel = 2
+
+CAMERA_MODELS = tuple(m for m in pycolmap.CameraModelId.__members__ if m != "INVALID")
+
+
+@dataclass(frozen=True)
+class KnownCamera:
+    model: str
+    params: tuple[float, ...]
+
+
+def parse_camera(model: str | None, params: str | None) -> KnownCamera | None:
+    """Check ``--camera-model`` / ``--camera-params`` (COLMAP's parameter order for the model)."""
+    if model is None and params is None:
+        return None
+    if model is None or params is None:
+        raise GroupmatchError(
+            "--camera-model and --camera-params go together: give both or neither"
+        )
+    model = model.upper()
+    if model not in CAMERA_MODELS:
+        raise GroupmatchError(
+            f"unknown camera model {model!r}: use one of {', '.join(CAMERA_MODELS)}"
+        )
+    try:
+        values = tuple(float(v) for v in params.replace(",", " ").split())
+    except ValueError:
+        raise GroupmatchError(
+            f'--camera-params {params!r} is not a list of numbers: write e.g. "1380,768,512"'
+        ) from None
+    info = pycolmap.Camera(model=model, width=1, height=1).params_info
+    expected = len(info.split(","))
+    if len(values) != expected or not all(np.isfinite(values)):
+        raise GroupmatchError(
+            f"--camera-params for {model} takes {expected} finite numbers ({info}), "
+            f"got {len(values)}: {params!r}"
+        )
+    return KnownCamera(model, values)
+
+
+def make_cameras(
+    image_dir: Path, names: list[str], sizes: dict[str, tuple[int, int]], known: KnownCamera | None
+) -> tuple[list[pycolmap.Camera], dict[str, int]]:
+    """Cameras and, per image, the index of its camera in that list."""
+    if known is not None:
+        w, h = sizes[names[0]]
+        others = [n for n in names if sizes[n] != (w, h)]
+        if others:
+            raise GroupmatchError(
+                f"--camera-params sets one camera, but {others[0]} is {sizes[others[0]][0]}x"
+                f"{sizes[others[0]][1]} and {names[0]} is {w}x{h}: drop the known camera"
+            )
+        cam = pycolmap.Camera(model=known.model, width=w, height=h, params=list(known.params))
+        cam.has_prior_focal_length = True
+        return [cam], {n: 0 for n in names}
+    cameras: list[pycolmap.Camera] = []
+    keys: dict[tuple, int] = {}
+    index: dict[str, int] = {}
+    for name in names:
+        w, h = sizes[name]
+        try:
+            guess = pycolmap.infer_camera_from_image(image_dir / name)
+            focal_prior = guess.has_prior_focal_length
+            # the guess is for the file's stored size; express the focal in the decoded size
+            focal = guess.mean_focal_length() * max(w, h) / max(guess.width, guess.height)
+        except Exception:  # unreadable EXIF or format pycolmap does not know
+            focal_prior, focal = False, 1.2 * max(w, h)
+        key = (w, h, round(focal, 3), focal_prior)
+        if key not in keys:
+            cam = pycolmap.Camera(
+                model="SIMPLE_RADIAL", width=w, height=h, params=[focal, w / 2, h / 2, 0.0]
+            )
+            cam.has_prior_focal_length = focal_prior
+            keys[key] = len(cameras)
+            cameras.append(cam)
+        index[name] = keys[key]
+    return cameras, index
+
+
+def verify_pair(
+    cam0: pycolmap.Camera,
+    kpts0: np.ndarray,
+    cam1: pycolmap.Camera,
+    kpts1: np.ndarray,
+    matches: np.ndarray,
+    max_error: float = 4.0,
+    seed: int = 0,
+    min_inliers: int = 15,
+) -> pycolmap.TwoViewGeometry:
+    """Seeded two-view geometry of one pair (calibrated when both cameras have a focal prior)."""
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.random_seed = seed
+    opts.ransac.max_error = max_error
+    opts.min_num_inliers = min_inliers
+    opts.compute_relative_pose = True
+    if len(matches) < 5:
+        return pycolmap.TwoViewGeometry()
+    return pycolmap.estimate_two_view_geometry(
+        cam0,
+        kpts0.astype(np.float64),
+        cam1,
+        kpts1.astype(np.float64),
+        matches.astype(np.uint32),
+        opts,
+    )
+
+
+def build_database(
+    image_dir: Path,
+    features_path: Path,
+    matches_path: Path,
+    names: list[str],
+    pairs: list[tuple[str, str]],
+    database_path: Path,
+    known_camera: KnownCamera | None = None,
+    seed: int = 0,
+    max_error: float = 4.0,
+    num_threads: int | None = None,
+) -> dict:
+    """Write ``database_path`` from scratch (through a temporary file); returns statistics:
+    ``pairs`` matched, ``verified`` pairs with a geometry, ``inliers`` in all."""
+    feats = {n: read_features(features_path, n) for n in names}
+    sizes = {n: tuple(int(v) for v in feats[n]["image_size"]) for n in names}
+    cameras, cam_index = make_cameras(image_dir, names, sizes, known_camera)
+
+    def verify(pair):
+        a, b = pair
+        m, _ = read_matches(matches_path, a, b)
+        tvg = verify_pair(
+            cameras[cam_index[a]],
+            feats[a]["keypoints"],
+            cameras[cam_index[b]],
+            feats[b]["keypoints"],
+            m,
+            max_error,
+            seed,
+        )
+        return m, tvg
+
+    threads = num_threads or min(4, os.cpu_count() or 1)
+    with ThreadPoolExecutor(threads) as pool:
+        results = list(pool.map(verify, pairs))
+
+    tmp = database_path.with_name(database_path.name + ".tmp")
+    tmp.unlink(missing_ok=True)
+    stats = {"pairs": len(pairs), "verified": 0, "inliers": 0}
+    with pycolmap.Database.open(tmp) as db:
+        cam_ids = [db.write_camera(cam) for cam in cameras]
+        image_ids = {}
+        for name in names:
+            image_ids[name] = db.write_image(
+                pycolmap.Image(name=name, camera_id=cam_ids[cam_index[name]])
+            )
+            db.write_keypoints(image_ids[name], feats[name]["keypoints"].astype(np.float32))
+        for (a, b), (m, tvg) in zip(pairs, results, strict=True):
+            db.write_matches(image_ids[a], image_ids[b], m.astype(np.uint32))
+            db.write_two_view_geometry(image_ids[a], image_ids[b], tvg)
+            if len(tvg.inlier_matches) > 0:
+                stats["verified"] += 1
+                stats["inliers"] += len(tvg.inlier_matches)
+    os.replace(tmp, database_path)
+    return stats

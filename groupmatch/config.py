@@ -1,0 +1,190 @@
+"""One typed configuration for the whole pipeline: dataclass defaults, YAML presets, flag overrides.
+
+A YAML preset holds a subset of the sections and keys below; unknown keys and wrong types are
+errors that list the valid keys. The effective configuration is saved as ``OUT/config.yaml``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import yaml
+
+from .errors import GroupmatchError
+
+
+@dataclass
+class FeaturesConfig:
+    type: str = "disk"  # disk | sift
+    max_keypoints: int = 2048
+    resize_max: int = 1600
+
+
+@dataclass
+class PairsConfig:
+    mode: str = "retrieval"  # retrieval | exhaustive
+    min_overlap: float = 0.1
+    top_k: int = 20
+
+
+@dataclass
+class GroupingConfig:
+    theta_min: float = 0.3
+    theta_max: float = 0.7
+    max_size: int = 4
+    score_norm: str = "group"  # group | degree
+
+
+@dataclass
+class MatcherConfig:
+    type: str = "nn"  # comatcher | lightglue | nn
+    ratio_test: float | None = None  # nn: Lowe's ratio; None means 0.8 for SIFT, off for DISK
+    filter_threshold: float = 0.1  # learned matchers: minimum match score
+    weights: str | None = None  # learned matchers: another checkpoint
+    batch_size: int = 8
+
+
+@dataclass
+class CameraConfig:
+    model: str | None = None
+    params: str | None = None
+
+
+@dataclass
+class VerificationConfig:
+    max_error: float = 4.0
+
+
+@dataclass
+class MappingConfig:
+    mapper: str = "incremental"
+
+
+@dataclass
+class Config:
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    pairs: PairsConfig = field(default_factory=PairsConfig)
+    grouping: GroupingConfig = field(default_factory=GroupingConfig)
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+CHOICES = {
+    ("features", "type"): ("disk", "sift"),
+    ("pairs", "mode"): ("retrieval", "exhaustive"),
+    ("grouping", "score_norm"): ("group", "degree"),
+    ("matcher", "type"): ("comatcher", "lightglue", "nn"),
+    ("mapping", "mapper"): ("incremental",),
+    ("device",): ("auto", "cpu", "cuda"),
+}
+
+
+def _check_type(value, hint, where: str):
+    """Coerce ints to floats where a float is expected; otherwise the type must match."""
+    allowed = typing.get_args(hint) if isinstance(hint, types.UnionType) else (hint,)
+    if value is None and type(None) in allowed:
+        return None
+    if float in allowed and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    for t in allowed:
+        if (
+            t is not type(None)
+            and isinstance(value, t)
+            and not (isinstance(value, bool) and t is not bool)
+        ):
+            return value
+    names = " or ".join("null" if t is type(None) else t.__name__ for t in allowed)
+    raise GroupmatchError(f"{where} must be {names}, got {value!r}")
+
+
+def _merge(obj, data: dict, where: str, source: str):
+    hints = typing.get_type_hints(type(obj))
+    valid = [f.name for f in fields(obj)]
+    for key, value in data.items():
+        if key not in valid:
+            raise GroupmatchError(
+                f"{source}: unknown key {where}{key!r}; valid keys: {', '.join(valid)}"
+            )
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise GroupmatchError(f"{source}: {where}{key} must be a mapping of its keys")
+            _merge(current, value, f"{where}{key}.", source)
+            continue
+        value = _check_type(value, hints[key], f"{source}: {where}{key}")
+        path = tuple(f"{where}{key}".split("."))
+        if path in CHOICES and value not in CHOICES[path]:
+            raise GroupmatchError(
+                f"{source}: {where}{key} must be one of {', '.join(CHOICES[path])}, got {value!r}"
+            )
+        setattr(obj, key, value)
+
+
+def merge(config: Config, data: dict, source: str = "config") -> Config:
+    """A copy of ``config`` with the nested values of ``data`` applied (checked)."""
+    out = Config(
+        **{
+            f.name: dataclasses.replace(v) if dataclasses.is_dataclass(v) else v
+            for f in fields(config)
+            for v in [getattr(config, f.name)]
+        }
+    )
+    _merge(out, data, "", source)
+    return out
+
+
+def load_config(path: Path | str | None = None, overrides: dict | None = None) -> Config:
+    """Defaults, then the YAML file, then ``overrides`` (nested dict, e.g. from CLI flags)."""
+    config = Config()
+    if path is not None:
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text())
+        except OSError as exc:
+            raise GroupmatchError(f"cannot read config {path}: {exc.strerror}") from None
+        except yaml.YAMLError as exc:
+            raise GroupmatchError(
+                f"config {path} is not valid YAML: {exc}".split("\n")[0]
+            ) from None
+        if data is not None:
+            if not isinstance(data, dict):
+                raise GroupmatchError(f"config {path} must be a mapping of sections")
+            config = merge(config, data, str(path))
+    if overrides:
+        config = merge(config, overrides, "command line")
+    return config
+
+
+def save_config(config: Config, path: Path) -> None:
+    path.write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+
+
+def read_saved_config(path: Path) -> dict | None:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def diff_configs(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two configuration dicts."""
+    out = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += diff_configs(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}")
+    return out

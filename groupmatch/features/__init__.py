@@ -1,0 +1,92 @@
+"""The features stage: local features of every image into ``features.h5`` (hloc's layout).
+
+Keypoints are stored in original-image pixels in COLMAP's convention (the centre of the top-left
+pixel is (0.5, 0.5)), whatever size the extractor ran at. Images already in the file are skipped,
+and unreadable images are skipped with a warning.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..errors import GroupmatchError
+from ..images import list_images, read_image, resize_max
+from ..io import atomic_h5, list_feature_names, write_features
+
+logger = logging.getLogger("groupmatch")
+
+EXTRACTORS = ("disk", "sift")
+CHUNK = 16  # images written per atomic commit of the h5 file: bounds what a kill loses
+
+
+def make_extractor(conf: dict, device: str = "auto"):
+    """The extractor named by ``conf["type"]``, configured by the rest of ``conf``."""
+    kind = conf.get("type", "disk")
+    if kind == "sift":
+        from .sift import SIFT
+
+        return SIFT(conf)
+    if kind == "disk":
+        from .disk import DISK
+
+        return DISK(conf, device=device)
+    raise GroupmatchError(f"unknown feature type {kind!r}: use one of {', '.join(EXTRACTORS)}")
+
+
+def extract_image(extractor, image: np.ndarray, resize: int | None) -> dict[str, np.ndarray]:
+    """Run ``extractor`` on one image (resized) and map keypoints back to original pixels."""
+    h, w = image.shape[:2]
+    small, scale = resize_max(image, resize)
+    feats = extractor(small)
+    # COLMAP's convention puts pixel corners on integers, so rescaling is a plain product.
+    feats["keypoints"] = feats["keypoints"] * np.float32(scale)
+    if "scales" in feats:
+        feats["scales"] = feats["scales"] * np.float32(scale)
+    feats["image_size"] = np.array([w, h], np.int64)
+    return feats
+
+
+def extract(
+    image_dir: Path,
+    features_path: Path,
+    conf: dict,
+    names: list[str] | None = None,
+    device: str = "auto",
+    progress: bool = True,
+) -> tuple[Path, list[str], list[tuple[str, str]]]:
+    """Extract features of ``names`` (default: every image below ``image_dir``).
+
+    Returns the features file, the names now in it (of those asked for) and the skipped
+    (name, reason) pairs.
+    """
+    image_dir, features_path = Path(image_dir), Path(features_path)
+    names = list_images(image_dir) if names is None else names
+    done = set(list_feature_names(features_path))
+    todo = [n for n in names if n not in done]
+    skipped: list[tuple[str, str]] = []
+    if todo:
+        extractor = make_extractor(conf, device)
+        bar = tqdm(total=len(todo), desc="features", unit="img", disable=not progress)
+        for start in range(0, len(todo), CHUNK):
+            with atomic_h5(features_path) as fd:
+                for name in todo[start : start + CHUNK]:
+                    try:
+                        image = read_image(image_dir / name, grayscale=extractor.grayscale)
+                    except GroupmatchError as exc:
+                        skipped.append((name, str(exc)))
+                    else:
+                        write_features(
+                            fd, name, extract_image(extractor, image, conf.get("resize_max"))
+                        )
+                    bar.update()
+        bar.close()
+    if skipped:
+        logger.warning(
+            "skipped %d unreadable image(s): %s", len(skipped), "; ".join(r for _, r in skipped)
+        )
+    stored = set(list_feature_names(features_path))
+    return features_path, [n for n in names if n in stored], skipped

@@ -1,0 +1,76 @@
+"""Finding and reading the input images.
+
+Image names are paths relative to the image folder, with ``/`` separators, sorted. Files that
+cannot be read are skipped with a warning that lists them; the run goes on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import GroupmatchError
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
+MIN_SIDE = 16
+
+
+def list_images(image_dir: Path | str) -> list[str]:
+    """Relative names of the files with an image extension below ``image_dir``, sorted."""
+    image_dir = Path(image_dir)
+    if not image_dir.is_dir():
+        raise GroupmatchError(f"image folder {image_dir} does not exist: pass a folder of photos")
+    names = sorted(
+        p.relative_to(image_dir).as_posix()
+        for p in image_dir.rglob("*")
+        if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")
+    )
+    if not names:
+        raise GroupmatchError(
+            f"no images found in {image_dir}: expected files ending in "
+            + ", ".join(IMAGE_EXTENSIONS)
+        )
+    return names
+
+
+def read_image(path: Path | str, grayscale: bool = False) -> np.ndarray:
+    """Read an image as uint8 RGB (H, W, 3) or grayscale (H, W), EXIF orientation applied.
+
+    16-bit images are scaled to 8 bits, alpha is dropped, palettes are expanded. Raises
+    GroupmatchError (naming the file) if it cannot be decoded.
+    """
+    path = Path(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)  # handles non-ASCII paths, unlike cv2.imread
+    except OSError as exc:
+        raise GroupmatchError(f"cannot read {path}: {exc.strerror}") from None
+    flags = cv2.IMREAD_ANYDEPTH | (cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+    image = cv2.imdecode(data, flags) if data.size else None
+    if image is None:
+        raise GroupmatchError(f"cannot decode {path}: not an image or corrupt; remove or replace")
+    if image.dtype == np.uint16:
+        image = (image.astype(np.float32) / 257.0).round().astype(np.uint8)
+    elif image.dtype != np.uint8:
+        image = cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    if not grayscale:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if min(image.shape[:2]) < MIN_SIDE:
+        raise GroupmatchError(
+            f"{path} is {image.shape[1]}x{image.shape[0]} px, too small to match "
+            f"(at least {MIN_SIDE} px a side): remove it"
+        )
+    return image
+
+
+def resize_max(image: np.ndarray, max_side: int | None) -> tuple[np.ndarray, float]:
+    """Downscale so the longest side is at most ``max_side``; returns the image and the scale
+    factor from the resized to the original pixel grid (>= 1)."""
+    h, w = image.shape[:2]
+    if not max_side or max(h, w) <= max_side:
+        return image, 1.0
+    scale = max(h, w) / max_side
+    size = (max(1, round(w / scale)), max(1, round(h / scale)))
+    resized = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return resized, max(h, w) / max(size)

@@ -1,0 +1,172 @@
+"""HDF5 files between stages, in hloc's layout.
+
+``features.h5``: one group per image name (a relative path; ``/`` makes nested groups, as hloc)::
+
+    keypoints    (N, 2) float32  pixel coordinates in the original image, COLMAP's convention:
+                                 the centre of the top-left pixel is (0.5, 0.5)
+    descriptors  (D, N) float32  transposed, as hloc stores them
+    scores       (N,)   float32
+    image_size   (2,)   int64    (width, height) of the original image
+
+``matches.h5``: one group per pair, named ``names_to_pair(name0, name1)``::
+
+    matches0           (N0,) int32    index into image 1's keypoints, or -1
+    matching_scores0   (N0,) float32
+
+Writers go through :func:`atomic_h5`, which writes a temporary copy and renames it, so a killed
+run never leaves a half-written file in place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+FEATURE_KEYS = ("keypoints", "descriptors", "scores", "image_size")
+
+
+def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
+    """hloc's pair key: the two names, their slashes replaced by dashes, joined by ``/``."""
+    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+@contextlib.contextmanager
+def atomic_h5(path: Path | str) -> Iterator[h5py.File]:
+    """Open ``path`` for appending through a temporary copy; rename it into place on success."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    if tmp.exists():
+        tmp.unlink()
+    if path.exists():
+        shutil.copyfile(path, tmp)
+    try:
+        with h5py.File(tmp, "a") as fd:
+            yield fd
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
+def _walk_groups(fd: h5py.File, required: tuple[str, ...]) -> list[str]:
+    names: list[str] = []
+
+    def visit(name: str, obj) -> None:
+        if isinstance(obj, h5py.Group) and all(k in obj for k in required):
+            names.append(name)
+
+    fd.visititems(visit)
+    return names
+
+
+def list_feature_names(path: Path | str) -> list[str]:
+    """Names of the images stored in a features file, sorted; empty if the file does not exist."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    with h5py.File(path, "r") as fd:
+        return sorted(_walk_groups(fd, FEATURE_KEYS))
+
+
+def write_features(fd: h5py.File, name: str, features: dict[str, np.ndarray]) -> None:
+    """Write one image's features into an open file; ``descriptors`` are given as (N, D)."""
+    if name in fd:
+        del fd[name]
+    grp = fd.create_group(name)
+    kpts = np.asarray(features["keypoints"], np.float32).reshape(-1, 2)
+    desc = np.asarray(features["descriptors"], np.float32)
+    if desc.shape[0] != len(kpts):
+        raise ValueError(f"descriptors {desc.shape} do not match {len(kpts)} keypoints")
+    grp.create_dataset("keypoints", data=kpts)
+    grp.create_dataset("descriptors", data=desc.T.copy())
+    grp.create_dataset("scores", data=np.asarray(features["scores"], np.float32).reshape(-1))
+    grp.create_dataset("image_size", data=np.asarray(features["image_size"], np.int64))
+    for key in ("scales", "orientations"):
+        if key in features:
+            grp.create_dataset(key, data=np.asarray(features[key], np.float32).reshape(-1))
+
+
+def read_features(path: Path | str, name: str) -> dict[str, np.ndarray]:
+    """One image's features; ``descriptors`` come back as (N, D), ``image_size`` as (w, h)."""
+    with h5py.File(path, "r") as fd:
+        grp = fd[name]
+        out = {k: grp[k][()] for k in grp.keys()}
+    out["descriptors"] = out["descriptors"].T.copy()
+    return out
+
+
+def write_matches(
+    fd: h5py.File, name0: str, name1: str, matches0: np.ndarray, scores0: np.ndarray
+) -> None:
+    """Write the matches of one pair into an open file (hloc layout)."""
+    key = names_to_pair(name0, name1)
+    if key in fd:
+        del fd[key]
+    grp = fd.create_group(key)
+    grp.create_dataset("matches0", data=np.asarray(matches0, np.int32))
+    grp.create_dataset("matching_scores0", data=np.asarray(scores0, np.float32))
+
+
+def find_pair(fd: h5py.File, name0: str, name1: str) -> tuple[str, bool] | None:
+    """The key under which a pair is stored and whether it is stored as (name1, name0)."""
+    for key, reverse in ((names_to_pair(name0, name1), False), (names_to_pair(name1, name0), True)):
+        if key in fd and "matches0" in fd[key]:
+            return key, reverse
+    return None
+
+
+def read_matches(path: Path | str, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+    """Matches of a pair as (K, 2) int indices (image 0, image 1) and (K,) scores.
+
+    Works whichever order the pair was stored in; a pair that is not stored gives an error.
+    """
+    with h5py.File(path, "r") as fd:
+        found = find_pair(fd, name0, name1)
+        if found is None:
+            raise KeyError(f"pair {name0} {name1} is not in {path}")
+        key, reverse = found
+        m0 = fd[key]["matches0"][()]
+        s0 = fd[key]["matching_scores0"][()]
+    valid = m0 > -1
+    idx = np.stack([np.flatnonzero(valid), m0[valid]], -1).astype(np.int64)
+    scores = s0[valid].astype(np.float32)
+    if reverse:
+        idx = idx[:, ::-1].copy()
+    return idx, scores
+
+
+def list_pairs_in_matches(path: Path | str) -> set[str]:
+    """The pair keys stored in a matches file (empty if it does not exist)."""
+    path = Path(path)
+    if not path.exists():
+        return set()
+    with h5py.File(path, "r") as fd:
+        return set(_walk_groups(fd, ("matches0",)))
+
+
+def read_pairs(path: Path | str) -> list[tuple[str, str]]:
+    """hloc's pairs file: one ``name0 name1`` a line."""
+    pairs = []
+    for line in Path(path).read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise ValueError(f"{path}: expected 'name0 name1' per line, got {line!r}")
+        pairs.append((parts[0], parts[1]))
+    return pairs
+
+
+def write_pairs(path: Path | str, pairs: list[tuple[str, str]]) -> None:
+    """Write hloc's pairs file atomically."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    os.replace(tmp, path)

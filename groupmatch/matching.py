@@ -1,0 +1,140 @@
+"""Pairwise matching: mutual nearest neighbours (the ``nn`` baseline) and the pairwise stage that
+writes ``matches.h5`` for any pairwise matcher (``nn`` or ``lightglue``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .io import atomic_h5, list_pairs_in_matches, names_to_pair, read_features, write_matches
+
+CHUNK = 64  # pairs per atomic commit of matches.h5
+
+nn_default_conf = {"ratio_test": None, "min_similarity": None, "batch_size": 16}
+
+
+def pad_stack(arrays: Sequence[np.ndarray], dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack (N_b, dim) arrays into (B, N_max, dim) zeros-padded, with a (B, N_max) bool mask."""
+    n_max = max([len(a) for a in arrays] + [1])
+    out = torch.zeros(len(arrays), n_max, dim)
+    mask = torch.zeros(len(arrays), n_max, dtype=torch.bool)
+    for b, a in enumerate(arrays):
+        out[b, : len(a)] = torch.from_numpy(np.asarray(a, np.float32).reshape(-1, dim))
+        mask[b, : len(a)] = True
+    return out, mask
+
+
+def mutual_nn(
+    desc0: torch.Tensor,
+    desc1: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+    ratio_test: float | None = None,
+    min_similarity: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mutual nearest neighbours of L2-normalised descriptors, batched.
+
+    Args:
+        desc0: (B, N, D), desc1: (B, M, D); mask0 (B, N), mask1 (B, M): True for real points.
+        ratio_test: Lowe's ratio on distances (nearest / second nearest must be below it).
+        min_similarity: minimum cosine similarity of a match.
+    Returns:
+        matches0 (B, N) long, index into image 1 or -1; scores0 (B, N) cosine similarity, 0 if none.
+    """
+    B, N, _ = desc0.shape
+    M = desc1.shape[1]
+    if N == 0 or M == 0:
+        return desc0.new_full((B, N), -1, dtype=torch.long), desc0.new_zeros((B, N))
+    sim = desc0 @ desc1.transpose(1, 2)
+    if mask0 is not None:
+        sim = sim.masked_fill(~mask0[:, :, None], -2.0)
+    if mask1 is not None:
+        sim = sim.masked_fill(~mask1[:, None, :], -2.0)
+    best0, nn0 = sim.max(2)
+    nn1 = sim.max(1).indices
+    ids = torch.arange(N, device=desc0.device)[None]
+    valid = nn1.gather(1, nn0) == ids
+    valid &= best0 > -2.0
+    if ratio_test is not None and M > 1:
+        top2 = sim.topk(2, dim=2).values
+        dist = (2 - 2 * top2.clamp(max=1.0)).clamp(min=0).sqrt()
+        valid &= dist[..., 0] < ratio_test * dist[..., 1]
+    if min_similarity is not None:
+        valid &= best0 >= min_similarity
+    matches0 = torch.where(valid, nn0, torch.full_like(nn0, -1))
+    scores0 = torch.where(valid, best0, torch.zeros_like(best0))
+    return matches0, scores0
+
+
+class NearestNeighborMatcher:
+    """Callable on a list of (features0, features1) dicts -> list of (matches0, scores0) arrays."""
+
+    def __init__(self, conf: dict | None = None):
+        self.conf = {**nn_default_conf, **(conf or {})}
+
+    def __call__(self, batch: list[tuple[dict, dict]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        dim = batch[0][0]["descriptors"].shape[1]
+        d0, m0 = pad_stack([f0["descriptors"] for f0, _ in batch], dim)
+        d1, m1 = pad_stack([f1["descriptors"] for _, f1 in batch], dim)
+        matches0, scores0 = mutual_nn(
+            d0, d1, m0, m1, self.conf["ratio_test"], self.conf["min_similarity"]
+        )
+        return [
+            (
+                matches0[b, : len(f0["keypoints"])].numpy(),
+                scores0[b, : len(f0["keypoints"])].numpy(),
+            )
+            for b, (f0, _) in enumerate(batch)
+        ]
+
+
+class FeatureCache:
+    """Reads features once per image from ``features.h5`` (bounded by the images of one chunk)."""
+
+    def __init__(self, features_path: Path):
+        self.path = features_path
+        self.cache: dict[str, dict] = {}
+
+    def __getitem__(self, name: str) -> dict:
+        if name not in self.cache:
+            self.cache[name] = read_features(self.path, name)
+        return self.cache[name]
+
+    def keep_only(self, names: set[str]) -> None:
+        self.cache = {k: v for k, v in self.cache.items() if k in names}
+
+
+def match_pairs(
+    matcher: Callable[[list[tuple[dict, dict]]], list[tuple[np.ndarray, np.ndarray]]],
+    features_path: Path,
+    pairs: list[tuple[str, str]],
+    matches_path: Path,
+    batch_size: int = 16,
+    progress: bool = True,
+    desc: str = "matching",
+) -> Path:
+    """Match the pairs not yet in ``matches_path`` with a pairwise ``matcher``."""
+    done = list_pairs_in_matches(matches_path)
+    todo = [
+        (a, b)
+        for a, b in pairs
+        if names_to_pair(a, b) not in done and names_to_pair(b, a) not in done
+    ]
+    cache = FeatureCache(Path(features_path))
+    bar = tqdm(total=len(todo), desc=desc, unit="pair", disable=not progress)
+    for start in range(0, len(todo), CHUNK):
+        chunk = todo[start : start + CHUNK]
+        cache.keep_only({n for p in chunk for n in p})
+        with atomic_h5(matches_path) as fd:
+            for b in range(0, len(chunk), batch_size):
+                sub = chunk[b : b + batch_size]
+                results = matcher([(cache[a], cache[c]) for a, c in sub])
+                for (a, c), (m0, s0) in zip(sub, results, strict=True):
+                    write_matches(fd, a, c, m0, s0)
+                bar.update(len(sub))
+    bar.close()
+    return Path(matches_path)

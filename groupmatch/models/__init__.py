@@ -1,0 +1,1 @@
+"""Neural networks: DISK (features), LightGlue (pairwise) and CoMatcher (groupwise)."""

@@ -1,0 +1,54 @@
+import pytest
+
+from groupmatch.config import Config, diff_configs, load_config
+from groupmatch.errors import GroupmatchError
+
+
+def test_defaults_file_then_overrides(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("features:\n  type: sift\n  max_keypoints: 1000\nverification:\n  max_error: 2\n")
+    config = load_config(path, {"features": {"max_keypoints": 500}, "seed": 3})
+    assert config.features.type == "sift"
+    assert config.features.max_keypoints == 500
+    assert config.verification.max_error == 2.0 and isinstance(config.verification.max_error, float)
+    assert config.seed == 3
+    assert Config().features.type == "disk"  # defaults are not mutated
+
+
+def test_unknown_key_lists_valid_keys(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("features:\n  kind: sift\n")
+    with pytest.raises(GroupmatchError, match=r"unknown key features.'kind'; valid keys: type, "):
+        load_config(path)
+    path.write_text("featurs: {}\n")
+    with pytest.raises(GroupmatchError, match="valid keys: features, pairs, grouping"):
+        load_config(path)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("features:\n  max_keypoints: many\n", "features.max_keypoints must be int, got 'many'"),
+        ("features:\n  max_keypoints: true\n", "must be int, got True"),
+        ("features:\n  type: orb\n", "features.type must be one of disk, sift, got 'orb'"),
+        ("features: 3\n", "features must be a mapping"),
+        ("- a\n- b\n", "must be a mapping of sections"),
+        ("features: [\n", "is not valid YAML"),
+    ],
+)
+def test_bad_values(tmp_path, text, message):
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    with pytest.raises(GroupmatchError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        load_config(path)
+
+
+def test_missing_file():
+    with pytest.raises(GroupmatchError, match="cannot read config"):
+        load_config("/nonexistent/c.yaml")
+
+
+def test_diff_configs_names_dotted_keys():
+    a = Config().to_dict()
+    b = load_config(None, {"features": {"type": "sift"}, "seed": 1}).to_dict()
+    assert diff_configs(a, b) == ["features.type", "seed"]
