@@ -220,5 +220,80 @@ def synth(out, num_images, seed, preset, textures, size):
     click.echo(f"{num_images} images in {out / 'images'}, ground truth in {out / 'gt'}")
 
 
+@main.command()
+@click.option(
+    "--overlap",
+    "overlap_path",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="N x N co-visibility matrix (.npy) in [0,1].",
+)
+@click.option(
+    "--names",
+    "names_path",
+    type=click.Path(path_type=Path),
+    help="Image names, one a line, in the matrix's row order (default 0..N-1).",
+)
+@click.option("--theta-min", type=float, default=0.3, show_default=True)
+@click.option("--theta-max", type=float, default=0.7, show_default=True)
+@click.option("--max-size", type=int, default=4, show_default=True)
+@click.option(
+    "--min-overlap",
+    type=float,
+    default=0.1,
+    show_default=True,
+    help="Pairs with overlap above this are edges of the graph.",
+)
+@click.option(
+    "--score-norm",
+    type=click.Choice(["group", "degree"]),
+    default="group",
+    show_default=True,
+    help="degree: the paper as printed; group: see the README.",
+)
+@click.option(
+    "--symmetrize",
+    type=click.Choice(["error", "mean", "max"]),
+    default="error",
+    show_default=True,
+    help="What to do with an asymmetric matrix.",
+)
+@click.option(
+    "-o",
+    "--output",
+    type=click.Path(path_type=Path),
+    default=Path("groups.json"),
+    show_default=True,
+)
+@friendly_errors
+def group(
+    overlap_path,
+    names_path,
+    theta_min,
+    theta_max,
+    max_size,
+    min_overlap,
+    score_norm,
+    symmetrize,
+    output,
+):
+    """Partition images into groups (the paper's Algorithm 1) from an overlap matrix."""
+    from groupmatch.grouping import read_groups, run, summarize_groups
+
+    path = run(
+        overlap_path,
+        names_path,
+        output,
+        symmetrize=symmetrize,
+        theta_min=theta_min,
+        theta_max=theta_max,
+        max_size=max_size,
+        min_overlap=min_overlap,
+        score_norm=score_norm,
+    )
+    groups, _ = read_groups(path)
+    click.echo(f"{summarize_groups(groups)}; written to {path}")
+
+
 if __name__ == "__main__":
     main()
