@@ -1,0 +1,67 @@
+import itertools
+
+import numpy as np
+import pytest
+
+from groupmatch.schedule import Pass, make_schedule, schedule_stats
+
+
+def _covered(schedule):
+    pairs = [tuple(sorted(p)) for p in schedule.all_pairs()]
+    return pairs
+
+
+def test_hand_made_two_groups():
+    # groups {0,1,2} and {3,4}; cross edges 0-3, 1-3, 2-3, 1-4
+    groups = [[0, 1, 2], [3, 4]]
+    edges = [(0, 1), (1, 2), (0, 3), (3, 1), (2, 3), (1, 4), (3, 4)]
+    s = make_schedule(groups, edges)
+    assert s.intra == {0: [(0, 1), (1, 2)], 1: [(3, 4)]}
+    # group 0 as sources needs targets {3, 4} (2 passes); group 1 as sources needs {0, 1, 2} (3)
+    assert s.passes == [Pass(0, (0, 1, 2), 3)]
+    assert s.pairwise == [(1, 4)]  # target 4 sees only source 1: a plain pairwise match
+    assert schedule_stats(s) == {
+        "intra_pairs": 3,
+        "passes": 1,
+        "pass_pairs": 3,
+        "pairwise_pairs": 1,
+    }
+
+
+def test_singleton_group_is_the_target():
+    groups = [[0, 1, 2, 3], [4]]
+    edges = [(0, 4), (1, 4), (3, 4), (0, 1)]
+    s = make_schedule(groups, edges)
+    assert s.passes == [Pass(0, (0, 1, 3), 4)]  # source 2 does not see 4: dropped
+    assert s.pairwise == []
+
+
+def test_tie_makes_first_group_the_source():
+    s = make_schedule([[0, 1], [2, 3]], [(0, 2), (1, 2), (0, 3), (1, 3)])
+    assert s.passes == [Pass(0, (0, 1), 2), Pass(0, (0, 1), 3)]
+
+
+def test_edge_outside_groups_is_an_error():
+    with pytest.raises(ValueError, match=r"images \[5\]"):
+        make_schedule([[0, 1]], [(0, 5)])
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_random_graphs_cover_each_pair_exactly_once(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 25))
+    perm = rng.permutation(n).tolist()
+    groups, k = [], 0
+    while k < n:
+        size = int(rng.integers(1, 5))
+        groups.append(perm[k : k + size])
+        k += size
+    edges = [(i, j) for i, j in itertools.combinations(range(n), 2) if rng.random() < 0.4]
+    s = make_schedule(groups, edges + [(j, i) for i, j in edges[:3]])  # duplicates, reversed
+    covered = _covered(s)
+    assert sorted(covered) == sorted(set(covered))  # none twice
+    assert set(covered) == set(edges)  # every co-visible pair
+    for p in s.passes:
+        assert len(p.sources) >= 2
+        assert all(tuple(sorted((x, p.target))) in set(edges) for x in p.sources)
+        assert p.target not in groups[p.group]
