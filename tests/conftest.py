@@ -25,3 +25,13 @@ def fountain() -> Path:
 @pytest.fixture(scope="session")
 def sample_fountain() -> Path:
     return ROOT / "data_samples" / "fountain"
+
+
+@pytest.fixture(scope="session")
+def synth_scene(tmp_path_factory) -> Path:
+    """The scene of the README's check: ``groupmatch synth scene --images 20 --seed 7``."""
+    from groupmatch.synthetic import synthesize
+
+    out = tmp_path_factory.mktemp("synth") / "scene"
+    synthesize(out, num_images=20, seed=7)
+    return out

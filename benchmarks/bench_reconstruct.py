@@ -1,0 +1,145 @@
+"""End-to-end benchmark: groupmatch's matchers against COLMAP's own SIFT pipeline.
+
+For every scene (the shared real scenes with their true intrinsics, and synthetic scenes) it runs
+``reconstruct`` with each method, evaluates against the ground truth, and prints a Markdown table:
+registered images, 3D points, mean track length, rotation error, AUC@5/10 and wall time per stage.
+
+    .venv/bin/python benchmarks/bench_reconstruct.py                      # everything
+    .venv/bin/python benchmarks/bench_reconstruct.py --scenes fountain-P11 --methods colmap sift+nn
+
+Methods: ``colmap`` (pycolmap extract_features + match_exhaustive + incremental_mapping) and
+``FEATURES+MATCHER`` for groupmatch (e.g. ``sift+nn``, ``disk+nn``, ``disk+lightglue``,
+``disk+comatcher``). All runs use the same known camera and seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+import pycolmap
+
+from groupmatch.config import load_config
+from groupmatch.evaluate import evaluate
+from groupmatch.mapping import mapper_options
+from groupmatch.pipeline import reconstruct
+from groupmatch.synthetic import synthesize
+
+ROOT = Path(__file__).resolve().parents[1]
+DATASETS = ROOT.parent / "shared" / "datasets"
+REAL_SCENES = ("fountain-P11", "Herz-Jesus-P8")
+SYNTH_SCENES = {"synth-occluded": ("occluded", 30, 0), "synth-repetitive": ("repetitive", 30, 0)}
+
+
+def known_camera(gt_dir: Path) -> tuple[str, str]:
+    rec = pycolmap.Reconstruction(str(gt_dir))
+    cam = next(iter(rec.cameras.values()))
+    return cam.model.name, ",".join(f"{p:.6f}" for p in cam.params)
+
+
+def scene_dirs(name: str, work: Path) -> tuple[Path, Path]:
+    if name in SYNTH_SCENES:
+        preset, n, seed = SYNTH_SCENES[name]
+        out = work / name
+        if not (out / "gt").is_dir():
+            synthesize(out, num_images=n, seed=seed, preset=preset)
+        return out / "images", out / "gt"
+    return DATASETS / name / "images", DATASETS / name / "gt"
+
+
+def run_colmap(images: Path, gt: Path, out: Path, max_side: int) -> dict:
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    model, params = known_camera(gt)
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = model
+    reader.camera_params = params
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = max_side
+    timings = {}
+    t = time.perf_counter()
+    pycolmap.extract_features(
+        out / "database.db",
+        images,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+    )
+    timings["features"] = time.perf_counter() - t
+    t = time.perf_counter()
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
+    pycolmap.match_exhaustive(out / "database.db", verification_options=verification)
+    timings["matching"] = time.perf_counter() - t
+    t = time.perf_counter()
+    n = len(list(images.iterdir()))
+    models = pycolmap.incremental_mapping(
+        out / "database.db", images, out / "sparse", mapper_options(n, 0, fix_intrinsics=True)
+    )
+    timings["mapping"] = time.perf_counter() - t
+    best = max(models, key=lambda k: models[k].num_reg_images())
+    return {"model": out / "sparse" / str(best), "timings": timings, "pairs": n * (n - 1) // 2}
+
+
+def run_groupmatch(images: Path, gt: Path, out: Path, method: str, max_side: int) -> dict:
+    features, matcher = method.split("+")
+    model, params = known_camera(gt)
+    config = load_config(
+        None,
+        {
+            "features": {"type": features, "resize_max": max_side},
+            "matcher": {"type": matcher},
+            "camera": {"model": model, "params": params},
+        },
+    )
+    summary = reconstruct(images, out, config, overwrite=True, progress=False)
+    return {"model": out / "sparse" / "0", "timings": summary["timings"], "pairs": summary["pairs"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenes", nargs="+", default=[*REAL_SCENES, *SYNTH_SCENES])
+    parser.add_argument("--methods", nargs="+", default=["colmap", "sift+nn", "disk+nn"])
+    parser.add_argument("--max-side", type=int, default=1600)
+    parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench")
+    parser.add_argument("--json", type=Path, help="Also write the rows as JSON here.")
+    args = parser.parse_args()
+
+    rows = []
+    header = (
+        "| scene | method | registered | 3D points | track length | rot. err. median (deg) "
+        "| AUC@5 | AUC@10 | time per stage (s) |"
+    )
+    print(header)
+    print("|" + "---|" * 9)
+    for scene in args.scenes:
+        images, gt = scene_dirs(scene, args.work)
+        for method in args.methods:
+            out = args.work / "runs" / scene / method.replace("+", "_")
+            start = time.perf_counter()
+            if method == "colmap":
+                result = run_colmap(images, gt, out, args.max_side)
+            else:
+                result = run_groupmatch(images, gt, out, method, args.max_side)
+            wall = time.perf_counter() - start
+            metrics = evaluate(result["model"], gt)
+            stages = ", ".join(f"{k} {v:.1f}" for k, v in result["timings"].items())
+            row = {"scene": scene, "method": method, "wall": wall, **metrics, **result}
+            row["model"] = str(row["model"])
+            rows.append(row)
+            print(
+                f"| {scene} | {method} | {metrics['registered']}/{metrics['total']} "
+                f"| {metrics['num_points3D']} | {metrics['mean_track_length']:.2f} "
+                f"| {metrics['rot_err_median_deg']:.3f} | {metrics['auc5']:.1f} "
+                f"| {metrics['auc10']:.1f} | {stages} (total {wall:.0f}) |",
+                flush=True,
+            )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
