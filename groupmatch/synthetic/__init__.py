@@ -1,0 +1,109 @@
+"""Synthetic textured scenes with exact ground truth (poses, intrinsics, depth, co-visibility).
+
+``synthesize(out_dir)`` writes::
+
+    out_dir/images/000.png ...    8-bit RGB, sorted names = camera order
+    out_dir/depth/000.npy ...     (H, W) float32 z-depth of the ray through each pixel centre
+    out_dir/gt/cameras.txt        COLMAP text model: one shared PINHOLE camera,
+    out_dir/gt/images.txt         true cam_from_world poses,
+    out_dir/gt/points3D.txt       no points
+    out_dir/gt/overlap.npy        (N, N) float32, O[i, j] = fraction of image i's pixels visible
+                                  in image j (rows/cols in sorted name order; not symmetric)
+
+The scene is a closed room, so every pixel has a finite depth. The same arguments give
+byte-identical files.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import GroupmatchError
+from .geometry import load_ground_truth, overlap_matrix, write_colmap_text
+from .render import render_view
+from .scene import PRESETS, build_scene, camera_poses
+
+__all__ = ["PRESETS", "synthesize", "intrinsics"]
+
+
+def intrinsics(width: int, height: int) -> np.ndarray:
+    """(3, 3) PINHOLE calibration of the synthetic camera (about 58 degrees horizontal FOV)."""
+    f = 0.9 * width
+    return np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
+
+
+def _check_args(num_images, preset, size) -> None:
+    if isinstance(num_images, bool) or not isinstance(num_images, (int, np.integer)):
+        raise GroupmatchError(f"num_images must be an integer, got {num_images!r}.")
+    if num_images < 1:
+        raise GroupmatchError(f"num_images must be at least 1, got {num_images}.")
+    if preset not in PRESETS:
+        raise GroupmatchError(
+            f"Unknown synthetic preset {preset!r}; choose one of {', '.join(PRESETS)}."
+        )
+    if len(size) != 2 or any(int(s) != s or s < 16 for s in size):
+        raise GroupmatchError(f"size must be (width, height) with both >= 16 pixels, got {size}.")
+
+
+def _clear_stale(folder: Path, suffix: str, keep: set[str]) -> None:
+    """Remove outputs of an earlier run (numbered files only) that this run does not rewrite."""
+    for p in folder.glob(f"*{suffix}"):
+        if p.stem.isdigit() and p.name not in keep:
+            p.unlink()
+
+
+def synthesize(
+    out_dir: Path,
+    num_images: int = 20,
+    seed: int = 0,
+    preset: str = "easy",
+    textures: Path | None = None,
+    size: tuple[int, int] = (640, 480),
+) -> Path:
+    """Render ``num_images`` views of a synthetic scene with ground truth into ``out_dir``.
+
+    preset: ``easy`` (a few boxes in a room), ``occluded`` (many boxes and pillars),
+    ``repetitive`` (identical objects sharing one texture). textures: a folder of photos to
+    texture surfaces with; procedural textures if None. size: (width, height).
+    """
+    _check_args(num_images, preset, size)
+    width, height = int(size[0]), int(size[1])
+    out_dir = Path(out_dir)
+    scene_seq, camera_seq = np.random.SeedSequence(seed).spawn(2)
+    scene = build_scene(np.random.default_rng(scene_seq), preset, width, textures)
+    poses = camera_poses(np.random.default_rng(camera_seq), num_images, scene)
+
+    digits = max(3, len(str(num_images - 1)))
+    names = [f"{k:0{digits}d}.png" for k in range(num_images)]
+    K = intrinsics(width, height)
+    write_colmap_text(out_dir / "gt", K, width, height, poses, names)
+    # Render from the poses as read back from the text files, so images and gt agree exactly.
+    gt = load_ground_truth(out_dir)
+
+    image_dir, depth_dir = out_dir / "images", out_dir / "depth"
+    image_dir.mkdir(parents=True, exist_ok=True)
+    depth_dir.mkdir(parents=True, exist_ok=True)
+    _clear_stale(image_dir, ".png", set(names))
+    _clear_stale(depth_dir, ".npy", {Path(n).stem + ".npy" for n in names})
+    depths = []
+    for name in names:
+        g = gt[name]
+        image, depth = render_view(scene, g["K"], g["R"], g["t"], width, height)
+        if not cv2.imwrite(str(image_dir / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+            raise GroupmatchError(f"Could not write {image_dir / name}.", exit_code=1)
+        np.save(depth_dir / (Path(name).stem + ".npy"), depth)
+        depths.append(depth)
+
+    stride = max(1, round(width / 160))
+    overlap = overlap_matrix(
+        depths,
+        [gt[n]["K"] for n in names],
+        [gt[n]["R"] for n in names],
+        [gt[n]["t"] for n in names],
+        stride=stride,
+    )
+    np.save(out_dir / "gt" / "overlap.npy", overlap)
+    return out_dir
