@@ -1,0 +1,87 @@
+"""Connecting: member pairs matched, verified and merged into tracks that are truly consistent."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from groupmatch.connecting import connect_group, run
+from groupmatch.features import extract
+from groupmatch.io import read_features, read_matches
+from groupmatch.matching import NearestNeighborMatcher
+from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints
+from groupmatch.tracks import read_tracks
+
+
+def track_precision(names, feats, track_ids, gt, px=3.0):
+    """Fraction of observation pairs in one track that truly correspond within ``px``."""
+    good = total = 0
+    for i, j in itertools.permutations(range(len(names)), 2):
+        a, b = gt[names[i]], gt[names[j]]
+        shared = np.intersect1d(track_ids[i][track_ids[i] > -1], track_ids[j][track_ids[j] > -1])
+        if len(shared) == 0:
+            continue
+        u = np.array([np.flatnonzero(track_ids[i] == t)[0] for t in shared])
+        v = np.array([np.flatnonzero(track_ids[j] == t)[0] for t in shared])
+        uv, visible = project_keypoints(
+            feats[i]["keypoints"][u],
+            a["depth"](),
+            a["K"],
+            a["R"],
+            a["t"],
+            b["K"],
+            b["R"],
+            b["t"],
+            b["depth"](),
+        )
+        err = np.linalg.norm(uv - feats[j]["keypoints"][v], axis=1)
+        good += int(((err < px) & visible).sum())
+        total += len(shared)
+    return good / max(total, 1), total
+
+
+@pytest.fixture(scope="module")
+def group_features(synth_scene, tmp_path_factory):
+    names = ["004.png", "005.png", "006.png", "007.png"]
+    path = tmp_path_factory.mktemp("feats") / "features.h5"
+    extract(
+        synth_scene / "images", path, {"type": "sift", "max_keypoints": 1024}, names, progress=False
+    )
+    return names, [read_features(path, n) for n in names], path
+
+
+def test_tracks_are_precise_on_a_synthetic_group(synth_scene, group_features):
+    names, feats, _ = group_features
+    track_ids, verified = connect_group(feats, NearestNeighborMatcher({"ratio_test": 0.8}))
+    assert sorted(verified) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    gt = load_ground_truth(synth_scene)
+    precision, observed = track_precision(names, feats, track_ids, gt)
+    assert observed > 500
+    assert precision >= 0.95
+    for k, ids in enumerate(track_ids):  # one keypoint per image per track
+        real = ids[ids > -1]
+        assert len(real) == len(np.unique(real)), k
+
+
+def test_run_writes_tracks_and_verified_matches(group_features, tmp_path):
+    names, feats, features_path = group_features
+    groups = [names[:3], names[3:]]  # the group of one has nothing to connect
+    lookup = dict(zip(names, feats, strict=True))
+    tracks, matches = tmp_path / "tracks.h5", tmp_path / "matches.h5"
+    run(
+        groups,
+        lookup.__getitem__,
+        NearestNeighborMatcher({"ratio_test": 0.8}),
+        tracks,
+        matches,
+        progress=False,
+    )
+    members, track_ids = read_tracks(tracks, "group_000")
+    assert members == names[:3]
+    idx, _ = read_matches(matches, names[0], names[2])
+    # verified matches join keypoints of one track (but for the few refused as conflicts)
+    same = (track_ids[0][idx[:, 0]] == track_ids[2][idx[:, 1]]) & (track_ids[0][idx[:, 0]] > -1)
+    assert len(idx) > 100
+    assert same.mean() > 0.95
+    with pytest.raises(KeyError):
+        read_matches(matches, names[0], names[3])
