@@ -98,6 +98,15 @@ def make_cameras(
     return cameras, index
 
 
+def cameras_by_name(
+    image_dir: Path, names: list[str], features_path: Path, known: KnownCamera | None
+) -> dict[str, pycolmap.Camera]:
+    """The camera of every image, as :func:`build_database` writes them."""
+    sizes = {n: tuple(int(v) for v in read_features(features_path, n)["image_size"]) for n in names}
+    cameras, index = make_cameras(image_dir, names, sizes, known)
+    return {n: cameras[index[n]] for n in names}
+
+
 def verify_pair(
     cam0: pycolmap.Camera,
     kpts0: np.ndarray,

@@ -138,3 +138,33 @@ def match_pairs(
                 bar.update(len(sub))
     bar.close()
     return Path(matches_path)
+
+
+def indices_to_matches0(idx: np.ndarray, scores: np.ndarray, n0: int):
+    """(K, 2) index pairs and (K,) scores -> hloc's ``matches0`` (n0,) and ``scores0`` (n0,)."""
+    matches0 = np.full(n0, -1, np.int64)
+    scores0 = np.zeros(n0, np.float32)
+    matches0[idx[:, 0]] = idx[:, 1]
+    scores0[idx[:, 0]] = scores
+    return matches0, scores0
+
+
+class LightGlueMatcher:
+    """Pairwise LightGlue with the project's weights, as a matcher callable."""
+
+    def __init__(self, conf: dict | None = None, device: str = "auto"):
+        from .models.lightglue import load_lightglue
+        from .models.weights import select_device
+
+        conf = dict(conf or {})
+        self.batch_size = conf.pop("batch_size", 8)
+        self.model = load_lightglue(conf.pop("weights", None), select_device(device), **conf)
+
+    def __call__(self, batch: list[tuple[dict, dict]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        from .models.lightglue import match_pairs_batched
+
+        results = match_pairs_batched(self.model, batch, self.batch_size)
+        return [
+            indices_to_matches0(idx, s, len(f0["keypoints"]))
+            for (f0, _), (idx, s) in zip(batch, results, strict=True)
+        ]

@@ -12,15 +12,19 @@ import os
 import shutil
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
-from .colmap_db import build_database, parse_camera
+import numpy as np
+
+from .colmap_db import build_database, cameras_by_name, parse_camera
 from .config import Config, diff_configs, read_saved_config, save_config
 from .errors import GroupmatchError
 from .features import extract
 from .images import list_images
 from .io import read_pairs, write_pairs
 from .mapping import finite_or_none, model_stats, reconstruct_incremental
+from .matching import FeatureCache, match_pairs
 
 logger = logging.getLogger("groupmatch")
 
@@ -110,10 +114,6 @@ def _sync_image_list(out_dir: Path, names: list[str]) -> None:
         os.replace(tmp, state_path)
 
 
-def exhaustive_pairs(names: list[str]) -> list[tuple[str, str]]:
-    return [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
-
-
 def make_pairwise_matcher(config: Config):
     kind = config.matcher.type
     if kind == "nn":
@@ -123,7 +123,72 @@ def make_pairwise_matcher(config: Config):
         if ratio is None and config.features.type == "sift":
             ratio = 0.8
         return NearestNeighborMatcher({"ratio_test": ratio})
-    raise GroupmatchError(f"matcher {kind!r} is not available yet: use --matcher nn")
+    if config.features.type != "disk":
+        raise GroupmatchError(
+            f"--matcher {kind} needs DISK features (its weights are DISK-LightGlue's): "
+            "use --features disk, or --matcher nn for SIFT"
+        )
+    from .matching import LightGlueMatcher
+
+    conf = {
+        "filter_threshold": config.matcher.filter_threshold,
+        "batch_size": config.matcher.batch_size,
+    }
+    if config.matcher.weights and kind == "lightglue":
+        conf["weights"] = config.matcher.weights
+    return LightGlueMatcher(conf, device=config.device)
+
+
+def _write_summary(out_dir: Path, summary: dict) -> dict:
+    summary["mean_reproj_error"] = finite_or_none(summary["mean_reproj_error"])
+    tmp = out_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, allow_nan=False))
+    os.replace(tmp, out_dir / "summary.json")
+    return summary
+
+
+def stage_overlap(features_path: Path, out_dir: Path, config: Config) -> list[tuple[str, str]]:
+    """overlap.npy, images.txt and pairs.txt; returns the pairs to match."""
+    from .retrieval import exhaustive_pairs
+    from .retrieval import run as run_retrieval
+
+    paths = run_retrieval(
+        features_path,
+        out_dir,
+        {"min_overlap": config.pairs.min_overlap, "top_k": config.pairs.top_k, "seed": config.seed},
+    )
+    if config.pairs.mode == "exhaustive":
+        names = paths["images"].read_text().splitlines()
+        pairs = exhaustive_pairs(names)
+        if read_pairs(paths["pairs"]) != pairs:
+            write_pairs(paths["pairs"], pairs)
+    return read_pairs(paths["pairs"])
+
+
+def stage_grouping(out_dir: Path, names: list[str], config: Config) -> list[list[str]]:
+    """groups.json from the overlap estimate (Algorithm 1)."""
+    from .grouping import group_images, read_groups, summarize_groups, write_groups
+
+    path = out_dir / "groups.json"
+    if not path.exists():
+        overlap = np.load(out_dir / "overlap.npy", allow_pickle=False)
+        params = {**vars(config.grouping), "min_overlap": config.pairs.min_overlap}
+        groups = group_images(overlap, **params)
+        write_groups(path, [[names[i] for i in g] for g in groups], params)
+    groups, _ = read_groups(path)
+    logger.info("groups: %s", summarize_groups(groups))
+    return groups
+
+
+def make_comatcher(config: Config):
+    from .models.comatcher import load_comatcher
+    from .models.weights import select_device
+
+    return load_comatcher(
+        mv_weights=config.matcher.weights,
+        device=select_device(config.device),
+        filter_threshold=config.matcher.filter_threshold,
+    )
 
 
 def reconstruct(
@@ -140,7 +205,11 @@ def reconstruct(
     known_camera = parse_camera(config.camera.model, config.camera.params)
     names = list_images(image_dir)
     prepare_output(image_dir, out_dir, config, overwrite)
+    summary_path = out_dir / "summary.json"
+    if summary_path.exists() and (out_dir / "sparse").is_dir():
+        return json.loads(summary_path.read_text())
     timings: dict[str, float] = {}
+    counts: dict[str, int] = {}
 
     with timed(timings, "features"):
         features_path, names, skipped = extract(
@@ -151,27 +220,69 @@ def reconstruct(
             device=config.device,
             progress=progress,
         )
-    if not names:
-        raise GroupmatchError(f"none of the images in {image_dir} could be read")
     _sync_image_list(out_dir, names)
 
-    pairs_path = out_dir / "pairs.txt"
-    with timed(timings, "pairs"):
-        if not pairs_path.exists():
-            write_pairs(pairs_path, exhaustive_pairs(names))
-        pairs = read_pairs(pairs_path)
+    with timed(timings, "overlap"):
+        pairs = stage_overlap(features_path, out_dir, config)
+    matches_path = out_dir / "matches.h5"
+    cache = FeatureCache(features_path)
 
-    with timed(timings, "matching"):
-        from .matching import match_pairs
+    if config.matcher.type == "comatcher":
+        from . import connecting, groupwise
+        from .schedule import make_schedule, schedule_stats
 
-        match_pairs(
-            make_pairwise_matcher(config),
-            features_path,
-            pairs,
-            out_dir / "matches.h5",
-            batch_size=config.matcher.batch_size,
-            progress=progress,
+        with timed(timings, "grouping"):
+            groups = stage_grouping(out_dir, names, config)
+        lightglue = make_pairwise_matcher(
+            replace(config, matcher=replace(config.matcher, type="lightglue", weights=None))
         )
+        cameras = cameras_by_name(image_dir, names, features_path, known_camera)
+        with timed(timings, "connecting"):
+            connecting.run(
+                groups,
+                cache.__getitem__,
+                lightglue,
+                out_dir / "tracks.h5",
+                matches_path,
+                cameras,
+                seed=config.seed,
+                max_error=config.verification.max_error,
+                progress=progress,
+            )
+        index = {n: i for i, n in enumerate(names)}
+        schedule = make_schedule(
+            [[index[n] for n in g] for g in groups], [(index[a], index[b]) for a, b in pairs]
+        )
+        with timed(timings, "matching"):
+            groupwise.run(
+                schedule,
+                names,
+                groups,
+                cache.__getitem__,
+                make_comatcher(config),
+                lightglue,
+                features_path,
+                out_dir / "tracks.h5",
+                matches_path,
+                progress=progress,
+            )
+        cache.keep_only(set())
+        # connecting matched every member pair of a group, co-visible or not
+        intra = [(a, b) for g in groups for i, a in enumerate(g) for b in g[i + 1 :]]
+        cross = [p for ps in schedule.passes for p in ps.pairs] + schedule.pairwise
+        matched = intra + [(names[a], names[b]) for a, b in cross]
+        counts = {"groups": len(groups), **schedule_stats(schedule)}
+    else:
+        with timed(timings, "matching"):
+            match_pairs(
+                make_pairwise_matcher(config),
+                features_path,
+                pairs,
+                matches_path,
+                batch_size=config.matcher.batch_size,
+                progress=progress,
+            )
+        matched = pairs
 
     database_path = out_dir / "database.db"
     with timed(timings, "verification"):
@@ -179,9 +290,9 @@ def reconstruct(
             stats = build_database(
                 image_dir,
                 features_path,
-                out_dir / "matches.h5",
+                matches_path,
                 names,
-                pairs,
+                matched,
                 database_path,
                 known_camera,
                 seed=config.seed,
@@ -189,9 +300,6 @@ def reconstruct(
             )
             logger.info("verified %d of %d pairs", stats["verified"], stats["pairs"])
 
-    summary_path = out_dir / "summary.json"
-    if summary_path.exists() and (out_dir / "sparse").is_dir():
-        return json.loads(summary_path.read_text())
     with timed(timings, "mapping"):
         models = reconstruct_incremental(
             database_path,
@@ -206,12 +314,9 @@ def reconstruct(
     summary.update(
         num_models=len(models),
         models=[m.num_reg_images() for m in models],
-        pairs=len(pairs),
+        pairs=len(matched),
+        **counts,
         skipped_images=[n for n, _ in skipped],
         timings=timings,
     )
-    summary["mean_reproj_error"] = finite_or_none(summary["mean_reproj_error"])
-    tmp = out_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, allow_nan=False))
-    os.replace(tmp, summary_path)
-    return summary
+    return _write_summary(out_dir, summary)
