@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pycolmap
 
-from groupmatch.config import load_config
+from groupmatch.config import load_config, save_config
 from groupmatch.evaluate import evaluate
 from groupmatch.mapping import mapper_options
 from groupmatch.pipeline import reconstruct
@@ -84,7 +84,9 @@ def run_colmap(images: Path, gt: Path, out: Path, max_side: int) -> dict:
     return {"model": out / "sparse" / str(best), "timings": timings, "pairs": n * (n - 1) // 2}
 
 
-def run_groupmatch(images: Path, gt: Path, out: Path, method: str, max_side: int) -> dict:
+def run_groupmatch(
+    images: Path, gt: Path, out: Path, method: str, max_side: int, features_from: Path | None
+) -> dict:
     features, matcher = method.split("+")
     model, params = known_camera(gt)
     config = load_config(
@@ -95,7 +97,13 @@ def run_groupmatch(images: Path, gt: Path, out: Path, method: str, max_side: int
             "camera": {"model": model, "params": params},
         },
     )
-    summary = reconstruct(images, out, config, overwrite=True, progress=False)
+    shutil.rmtree(out, ignore_errors=True)
+    if features_from is not None and features_from.exists():
+        # reuse the features of an earlier method: an OUT with this run's settings resumes
+        out.mkdir(parents=True)
+        save_config(config, out / "config.yaml")
+        shutil.copyfile(features_from, out / "features.h5")
+    summary = reconstruct(images, out, config, progress=False)
     return {"model": out / "sparse" / "0", "timings": summary["timings"], "pairs": summary["pairs"]}
 
 
@@ -117,13 +125,18 @@ def main() -> None:
     print("|" + "---|" * 9)
     for scene in args.scenes:
         images, gt = scene_dirs(scene, args.work)
+        features_of: dict[str, Path] = {}
         for method in args.methods:
             out = args.work / "runs" / scene / method.replace("+", "_")
             start = time.perf_counter()
             if method == "colmap":
                 result = run_colmap(images, gt, out, args.max_side)
             else:
-                result = run_groupmatch(images, gt, out, method, args.max_side)
+                kind = method.split("+")[0]
+                result = run_groupmatch(
+                    images, gt, out, method, args.max_side, features_of.get(kind)
+                )
+                features_of.setdefault(kind, out / "features.h5")
             wall = time.perf_counter() - start
             metrics = evaluate(result["model"], gt)
             stages = ", ".join(f"{k} {v:.1f}" for k, v in result["timings"].items())

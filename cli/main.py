@@ -221,6 +221,26 @@ def synth(out, num_images, seed, preset, textures, size):
 
 
 @main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--min-overlap", type=float, default=None, help="Pairs above this are matched.")
+@click.option("--top-k", type=int, default=None, help="Neighbours of each image checked.")
+@click.option("--overwrite", is_flag=True, help="Recompute even if the outputs are current.")
+@friendly_errors
+def overlap(out, min_overlap, top_k, overwrite):
+    """Estimate co-visibility from OUT/features.h5: overlap.npy, images.txt, pairs.txt."""
+    from groupmatch.io import read_pairs
+    from groupmatch.retrieval import run as run_retrieval
+
+    features = out / "features.h5"
+    if not features.is_file():
+        raise GroupmatchError(f"{features} does not exist: run 'groupmatch extract IMAGES {out}'")
+    conf = {k: v for k, v in (("min_overlap", min_overlap), ("top_k", top_k)) if v is not None}
+    paths = run_retrieval(features, out, conf, overwrite=overwrite)
+    n = len(paths["images"].read_text().splitlines())
+    click.echo(f"{len(read_pairs(paths['pairs']))} pairs of {n} images in {paths['pairs']}")
+
+
+@main.command()
 @click.option(
     "--overlap",
     "overlap_path",
