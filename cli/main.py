@@ -5,43 +5,17 @@ Every GroupmatchError becomes one line on stderr and its exit code (2 for bad in
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
-import sys
 from pathlib import Path
 
 import click
 
 from groupmatch.errors import GroupmatchError
 
+from .common import friendly_errors
+
 logger = logging.getLogger("groupmatch")
-
-
-def _setup_logging(verbose: bool = False) -> None:
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("groupmatch: %(message)s"))
-    logger.handlers[:] = [handler]
-    logger.setLevel(logging.DEBUG if verbose else logging.INFO)
-    logger.propagate = False
-
-
-def friendly_errors(func):
-    """Turn the library's errors into one-line messages and exit codes."""
-
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        _setup_logging()
-        try:
-            return func(*args, **kwargs)
-        except GroupmatchError as exc:
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(exc.exit_code)
-        except KeyboardInterrupt:
-            click.echo("interrupted: rerun the same command to resume", err=True)
-            sys.exit(130)
-
-    return wrapper
 
 
 def _size(value: str) -> tuple[int, int]:
