@@ -6,6 +6,7 @@ cannot be read are skipped with a warning that lists them; the run goes on.
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import cv2
@@ -14,7 +15,7 @@ import numpy as np
 from .errors import GroupmatchError
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
-MIN_SIDE = 16
+MIN_SIDE = 64  # smaller images hold too few features to match
 
 
 def list_images(image_dir: Path | str) -> list[str]:
@@ -59,9 +60,26 @@ def read_image(path: Path | str, grayscale: bool = False) -> np.ndarray:
     if min(image.shape[:2]) < MIN_SIDE:
         raise GroupmatchError(
             f"{path} is {image.shape[1]}x{image.shape[0]} px, too small to match "
-            f"(at least {MIN_SIDE} px a side): remove it"
+            f"(at least {MIN_SIDE} px a side): skipped; remove it or use a larger copy"
         )
     return image
+
+
+def find_duplicates(image_dir: Path | str, names: list[str]) -> dict[str, str]:
+    """Files whose bytes equal an earlier file's: {duplicate name: first name}."""
+    image_dir = Path(image_dir)
+    first: dict[str, str] = {}
+    duplicates: dict[str, str] = {}
+    for name in names:
+        try:
+            digest = hashlib.sha1((image_dir / name).read_bytes()).hexdigest()
+        except OSError:
+            continue  # reported when the image is read
+        if digest in first:
+            duplicates[name] = first[digest]
+        else:
+            first[digest] = name
+    return duplicates
 
 
 def resize_max(image: np.ndarray, max_side: int | None) -> tuple[np.ndarray, float]:

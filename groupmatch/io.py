@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shlex
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -151,22 +152,30 @@ def list_pairs_in_matches(path: Path | str) -> set[str]:
 
 
 def read_pairs(path: Path | str) -> list[tuple[str, str]]:
-    """hloc's pairs file: one ``name0 name1`` a line."""
+    """hloc's pairs file: one ``name0 name1`` a line (names with spaces in shell quotes)."""
     pairs = []
-    for line in Path(path).read_text().splitlines():
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
         line = line.strip()
         if not line or line.startswith("#"):
             continue
-        parts = line.split()
+        try:
+            parts = shlex.split(line) if ("'" in line or '"' in line) else line.split()
+        except ValueError:
+            parts = []
         if len(parts) != 2:
             raise ValueError(f"{path}: expected 'name0 name1' per line, got {line!r}")
         pairs.append((parts[0], parts[1]))
     return pairs
 
 
+def _quote(name: str) -> str:
+    return shlex.quote(name) if any(c.isspace() or c in "'\"" for c in name) else name
+
+
 def write_pairs(path: Path | str, pairs: list[tuple[str, str]]) -> None:
-    """Write hloc's pairs file atomically."""
+    """Write hloc's pairs file atomically; names with white space or quotes are shell-quoted
+    (hloc itself cannot read such names)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    tmp.write_text("".join(f"{_quote(a)} {_quote(b)}\n" for a, b in pairs), encoding="utf-8")
     os.replace(tmp, path)

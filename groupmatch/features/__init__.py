@@ -14,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..errors import GroupmatchError
-from ..images import list_images, read_image, resize_max
+from ..images import find_duplicates, list_images, read_image, resize_max
 from ..io import atomic_h5, list_feature_names, write_features
 
 logger = logging.getLogger("groupmatch")
@@ -65,9 +65,13 @@ def extract(
     """
     image_dir, features_path = Path(image_dir), Path(features_path)
     names = list_images(image_dir) if names is None else names
+    duplicates = find_duplicates(image_dir, names)
+    skipped: list[tuple[str, str]] = [
+        (n, f"{image_dir / n} is identical to {first}: skipped") for n, first in duplicates.items()
+    ]
+    names = [n for n in names if n not in duplicates]
     done = set(list_feature_names(features_path))
     todo = [n for n in names if n not in done]
-    skipped: list[tuple[str, str]] = []
     if todo:
         extractor = make_extractor(conf, device)
         bar = tqdm(total=len(todo), desc="features", unit="img", disable=not progress)
@@ -89,4 +93,4 @@ def extract(
             "skipped %d unreadable image(s): %s", len(skipped), "; ".join(r for _, r in skipped)
         )
     stored = set(list_feature_names(features_path))
-    return features_path, [n for n in names if n in stored], skipped
+    return features_path, [n for n in names if n in stored], sorted(skipped)
