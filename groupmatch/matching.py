@@ -118,16 +118,19 @@ def match_pairs(
     desc: str = "matching",
 ) -> Path:
     """Match the pairs not yet in ``matches_path`` with a pairwise ``matcher``."""
+    # Chunks are cut from the whole pair list, not from what is left to do, so a resumed run
+    # batches every pair with the same neighbours as an uninterrupted one (batch composition
+    # changes the results of adaptive LightGlue), and a chunk is committed whole or not at all.
     done = list_pairs_in_matches(matches_path)
+    chunks = [pairs[i : i + CHUNK] for i in range(0, len(pairs), CHUNK)]
     todo = [
-        (a, b)
-        for a, b in pairs
-        if names_to_pair(a, b) not in done and names_to_pair(b, a) not in done
+        c
+        for c in chunks
+        if not all(names_to_pair(a, b) in done or names_to_pair(b, a) in done for a, b in c)
     ]
     cache = FeatureCache(Path(features_path))
-    bar = tqdm(total=len(todo), desc=desc, unit="pair", disable=not progress)
-    for start in range(0, len(todo), CHUNK):
-        chunk = todo[start : start + CHUNK]
+    bar = tqdm(total=sum(map(len, todo)), desc=desc, unit="pair", disable=not progress)
+    for chunk in todo:
         cache.keep_only({n for p in chunk for n in p})
         with atomic_h5(matches_path) as fd:
             for b in range(0, len(chunk), batch_size):

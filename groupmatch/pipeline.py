@@ -45,7 +45,7 @@ OUTPUT_FILES = (
     "log.txt",
 )
 # settings that do not change any output, so a rerun may change them and still resume
-RESUMABLE_KEYS = {"device", "matcher.batch_size"}
+RESUMABLE_KEYS = {"device"}
 
 
 def _remove(path: Path) -> None:
