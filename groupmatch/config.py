@@ -20,7 +20,7 @@ from .errors import GroupmatchError
 @dataclass
 class FeaturesConfig:
     type: str = "disk"  # disk | sift
-    max_keypoints: int = 2048
+    max_keypoints: int | None = None  # None: the extractor's default, DISK 2048, SIFT 8192
     resize_max: int = 1600
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .io import atomic_h5, list_pairs_in_matches, names_to_pair, write_matches
-from .matching import indices_to_matches0, match_pairs
+from .matching import match_pairs
 from .schedule import Schedule
 from .tracks import group_key, read_tracks
 
@@ -39,7 +39,7 @@ def run(
     progress: bool = True,
 ) -> dict:
     """Run the cross-group part of ``schedule`` (indices into ``names``); returns counts."""
-    from .models.comatcher import match_group
+    from .models.comatcher import match_group_matches0
 
     done = list_pairs_in_matches(matches_path)
     todo = [
@@ -62,11 +62,10 @@ def run(
                 sources = [names[s] for s in p.sources]
                 target = names[p.target]
                 source_feats = [read(s) for s in sources]
-                results = match_group(
+                results = match_group_matches0(
                     comatcher, read(target), source_feats, source_tracks(p.group, sources)
                 )
-                for s, feats, (idx, scores) in zip(sources, source_feats, results, strict=True):
-                    m0, s0 = indices_to_matches0(idx, scores, len(feats["keypoints"]))
+                for s, (m0, s0) in zip(sources, results, strict=True):
                     write_matches(fd, s, target, m0, s0)
                 bar.update()
     bar.close()

@@ -26,6 +26,7 @@ CHUNK = 16  # images written per atomic commit of the h5 file: bounds what a kil
 def make_extractor(conf: dict, device: str = "auto"):
     """The extractor named by ``conf["type"]``, configured by the rest of ``conf``."""
     kind = conf.get("type", "disk")
+    conf = {k: v for k, v in conf.items() if v is not None}
     if kind == "sift":
         from .sift import SIFT
 

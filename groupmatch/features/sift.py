@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-default_conf = {"max_keypoints": 4096, "resize_max": 1600, "contrast_threshold": 0.02}
+default_conf = {"max_keypoints": 8192, "resize_max": 1600, "contrast_threshold": 0.02}
 
 
 class SIFT:
