@@ -41,7 +41,7 @@ class GroupingConfig:
 
 @dataclass
 class MatcherConfig:
-    type: str = "nn"  # comatcher | lightglue | nn
+    type: str = "comatcher"  # comatcher | lightglue | nn
     ratio_test: float | None = None  # nn: Lowe's ratio; None means 0.8 for SIFT, off for DISK
     filter_threshold: float = 0.1  # learned matchers: minimum match score
     weights: str | None = None  # learned matchers: another checkpoint

@@ -28,8 +28,8 @@ def test_unknown_key_lists_valid_keys(tmp_path):
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("features:\n  max_keypoints: many\n", "features.max_keypoints must be int, got 'many'"),
-        ("features:\n  max_keypoints: true\n", "must be int, got True"),
+        ("features:\n  max_keypoints: many\n", "features.max_keypoints must be int or null, got 'many'"),
+        ("features:\n  max_keypoints: true\n", "must be int or null, got True"),
         ("features:\n  type: orb\n", "features.type must be one of disk, sift, got 'orb'"),
         ("features: 3\n", "features must be a mapping"),
         ("- a\n- b\n", "must be a mapping of sections"),
@@ -52,3 +52,14 @@ def test_diff_configs_names_dotted_keys():
     a = Config().to_dict()
     b = load_config(None, {"features": {"type": "sift"}, "seed": 1}).to_dict()
     assert diff_configs(a, b) == ["features.type", "seed"]
+
+
+def test_shipped_presets_load():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    presets = {p.stem: load_config(p) for p in root.glob("*.yaml") if not p.stem.startswith("train")}
+    assert {"default", "fast", "pairwise-lightglue"} <= set(presets)
+    assert presets["default"].to_dict() == Config().to_dict()  # the file spells out the defaults
+    assert presets["fast"].matcher.type == "nn" and presets["fast"].features.type == "sift"
+    assert presets["pairwise-lightglue"].matcher.type == "lightglue"

@@ -1,0 +1,24 @@
+# The defaults of `groupmatch reconstruct`, spelled out: DISK features, retrieval pairs, groups
+# of up to 4 images, CoMatcher for the pairs between groups.
+features:
+  type: disk
+  max_keypoints: null  # the extractor's default: DISK 2048, SIFT 8192
+  resize_max: 1600
+pairs:
+  mode: retrieval
+  min_overlap: 0.1
+  top_k: 20
+grouping:
+  theta_min: 0.3
+  theta_max: 0.7
+  max_size: 4
+  score_norm: group
+matcher:
+  type: comatcher
+  filter_threshold: 0.1
+verification:
+  max_error: 4.0
+mapping:
+  mapper: incremental
+seed: 0
+device: auto

@@ -1,0 +1,5 @@
+# The hloc-style pairwise baseline: DISK + LightGlue on every retrieval pair.
+features:
+  type: disk
+matcher:
+  type: lightglue

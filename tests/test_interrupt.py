@@ -1,0 +1,112 @@
+"""Interruptions and repeat runs: SIGKILL at several stages, then a rerun that finishes with the
+same model as an uninterrupted run; two runs give byte-identical matches."""
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+pytestmark = pytest.mark.slow
+
+ARGS = ["--max-keypoints", "512", "--quiet"]
+# each marker is a file that appears while a stage runs (a temporary) or when the one before ends
+KILL_MARKERS = ["features.h5.tmp", "pairs.txt", "tracks.h5", "database.db.tmp", "sparse.tmp"]
+
+
+def command(images: Path, out: Path) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "groupmatch_cli.main",
+        "reconstruct",
+        str(images),
+        str(out),
+        *ARGS,
+    ]
+
+
+def run_to_end(images: Path, out: Path) -> None:
+    result = subprocess.run(command(images, out), capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
+def run_and_kill(images: Path, out: Path, marker: str, timeout: float = 600) -> bool:
+    """Start a run and SIGKILL it as soon as ``out/marker`` exists; False if it ended first."""
+    proc = subprocess.Popen(command(images, out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    start = time.monotonic()
+    try:
+        while proc.poll() is None and time.monotonic() - start < timeout:
+            if (out / marker).exists():
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait()
+                return True
+            time.sleep(0.005)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, proc.stderr.read().decode()[-2000:]
+    return False
+
+
+def model_signature(path: Path) -> tuple[int, int, dict[str, np.ndarray]]:
+    rec = pycolmap.Reconstruction(str(path))
+    poses = {}
+    for image_id in rec.reg_image_ids():
+        image = rec.images[image_id]
+        pose = image.cam_from_world()
+        poses[image.name] = np.concatenate([pose.rotation.quat, pose.translation])
+    return rec.num_reg_images(), rec.num_points3D(), poses
+
+
+def md5(path: Path) -> str:
+    return hashlib.md5(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def small_scene(tmp_path_factory):
+    from groupmatch.synthetic import synthesize
+
+    out = tmp_path_factory.mktemp("interrupt") / "scene"
+    synthesize(out, num_images=12, seed=3, size=(320, 240))
+    return out / "images"
+
+
+@pytest.fixture(scope="module")
+def reference(small_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("reference") / "out"
+    run_to_end(small_scene, out)
+    return out
+
+
+def test_two_runs_are_identical(small_scene, reference, tmp_path):
+    run_to_end(small_scene, tmp_path / "out")
+    for name in ("matches.h5", "features.h5", "overlap.npy", "pairs.txt", "groups.json"):
+        assert md5(tmp_path / "out" / name) == md5(reference / name), name
+    assert (
+        model_signature(tmp_path / "out" / "sparse" / "0")[:2]
+        == model_signature(reference / "sparse" / "0")[:2]
+    )
+
+
+def test_killed_at_every_stage_then_resumed(small_scene, reference, tmp_path):
+    out = tmp_path / "out"
+    killed = [m for m in KILL_MARKERS if run_and_kill(small_scene, out, m)]
+    assert len(killed) >= 3, killed  # most kill points were reached before the run ended
+    for leftover in out.glob("*.tmp"):  # a killed stage may leave a temporary ...
+        assert leftover.name.endswith(".tmp")
+    run_to_end(small_scene, out)  # ... which the rerun never trusts
+    assert not list(out.glob("*.tmp"))
+    registered, points, poses = model_signature(out / "sparse" / "0")
+    ref_registered, ref_points, ref_poses = model_signature(reference / "sparse" / "0")
+    assert (registered, points) == (ref_registered, ref_points)
+    for name, pose in ref_poses.items():
+        np.testing.assert_allclose(poses[name], pose, atol=1e-6)
+    assert md5(out / "pairs.txt") == md5(reference / "pairs.txt")
