@@ -289,5 +289,11 @@ def group(
     click.echo(f"{summarize_groups(groups)}; written to {path}")
 
 
+from .tools import export, report, viz  # noqa: E402  (commands defined in their own module)
+
+main.add_command(export)
+main.add_command(viz)
+main.add_command(report)
+
 if __name__ == "__main__":
     main()

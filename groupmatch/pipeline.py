@@ -42,6 +42,7 @@ OUTPUT_FILES = (
     "sparse",
     "summary.json",
     "report.html",
+    "report",
     "log.txt",
 )
 # settings that do not change any output, so a rerun may change them and still resume
@@ -99,7 +100,7 @@ def timed(timings: dict, stage: str):
     timings[stage] = round(timings.get(stage, 0.0) + time.perf_counter() - start, 3)
 
 
-def _sync_image_list(out_dir: Path, names: list[str]) -> None:
+def _sync_image_list(out_dir: Path, image_dir: Path, names: list[str]) -> None:
     """When the set of images changed since the last run, drop what depends on all of them."""
     state_path = out_dir / "state.json"
     state = json.loads(state_path.read_text()) if state_path.exists() else {}
@@ -107,10 +108,12 @@ def _sync_image_list(out_dir: Path, names: list[str]) -> None:
         remove_outputs(
             out_dir,
             ("overlap.npy", "images.txt", "pairs.txt", "groups.json", "tracks.h5", "database.db")
-            + ("sparse", "summary.json", "report.html"),
+            + ("sparse", "summary.json", "report.html", "report"),
         )
+    new_state = {"images": names, "image_dir": str(image_dir.resolve())}
+    if state != new_state:
         tmp = state_path.with_name("state.json.tmp")
-        tmp.write_text(json.dumps({"images": names}))
+        tmp.write_text(json.dumps(new_state))
         os.replace(tmp, state_path)
 
 
@@ -220,7 +223,7 @@ def reconstruct(
             device=config.device,
             progress=progress,
         )
-    _sync_image_list(out_dir, names)
+    _sync_image_list(out_dir, image_dir, names)
 
     with timed(timings, "overlap"):
         pairs = stage_overlap(features_path, out_dir, config)
@@ -319,4 +322,8 @@ def reconstruct(
         skipped_images=[n for n, _ in skipped],
         timings=timings,
     )
-    return _write_summary(out_dir, summary)
+    _write_summary(out_dir, summary)
+    from .report import write_report
+
+    write_report(out_dir, image_dir)
+    return summary

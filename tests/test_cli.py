@@ -56,7 +56,7 @@ def test_refuses_foreign_nonempty_output(tmp_path, sample_fountain):
     out = tmp_path / "out"
     out.mkdir()
     (out / "precious.txt").write_text("keep me")
-    result = run("reconstruct", sample_fountain / "images", out, "--features", "sift")
+    result = run("reconstruct", sample_fountain / "images", out, "--features", "sift", "--matcher", "nn")
     assert result.exit_code == 2
     assert "is not empty and is not a groupmatch output" in _last_line(result)
     assert (out / "precious.txt").read_text() == "keep me"

@@ -21,10 +21,12 @@ def evaluate(model, gt):
     return json.loads(cli("evaluate", model, "--gt", gt, "--json").output)
 
 
-@pytest.mark.parametrize("features", ["sift", "disk"])
-def test_synthetic_scene(synth_scene, tmp_path, features):
+@pytest.mark.parametrize("method", ["sift+nn", "disk+comatcher"])
+def test_synthetic_scene(synth_scene, tmp_path, method):
+    features, matcher = method.split("+")
     out = tmp_path / "out"
     args = ["reconstruct", synth_scene / "images", out, "--features", features, "--quiet"]
+    args += ["--matcher", matcher]
     cli(*args, "--max-keypoints", 1024)
     metrics = evaluate(out / "sparse" / "0", synth_scene / "gt")
     assert metrics["registered"] >= 19
