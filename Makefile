@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DATASETS ?= ../shared/datasets
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup browser demo test lint bench clean
 
 setup: $(STAMP)
 
@@ -23,8 +23,15 @@ demo: setup
 		--camera-model PINHOLE --camera-params "$$(cat data_samples/fountain/camera.txt)" --overwrite
 	$(BIN)/groupmatch evaluate out/demo/sparse/0 --gt data_samples/fountain/gt
 
-test: setup
-	$(BIN)/python -m pytest -q -x --durations=15
+# headless Chromium renders OUT/report.html in a test; installed when possible (root + apt),
+# otherwise that test skips with its reason
+browser:
+	@command -v chromium >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null \
+		&& (apt-get update -qq && apt-get install -y -qq chromium >/dev/null) \
+		|| echo "chromium not installed: the report rendering test will skip"; }
+
+test: setup browser
+	$(BIN)/python -m pytest -q --durations=15
 
 lint: setup
 	$(BIN)/ruff check groupmatch cli tests benchmarks
