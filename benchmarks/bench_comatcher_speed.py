@@ -62,9 +62,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (cores are shared)")
+    parser.add_argument("--points", type=int, nargs="*", default=[1024, 2048])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    all_feats = extract([0, 1, 2, 3, 4], 2048)
+    all_feats = extract([0, 1, 2, 3, 4], max(args.points))
     lightglue = LightGlue(NO_ADAPT).eval()
     untrained = CoMatcher().eval()
     gated = CoMatcher().eval()
@@ -77,7 +78,7 @@ def main() -> None:
         "CoMatcher untrained ms/pair | ratio | CoMatcher gated ms/pair | ratio |"
     )
     print(header + "\n|" + "---|" * 8)
-    for n in (1024, 2048):
+    for n in args.points:
         feats = [top(f, n) for f in all_feats]
         for m in (3, 4):
             sources, target = feats[:m], feats[4]

@@ -1,0 +1,342 @@
+"""CoMatcher: equivalence with LightGlue when untrained, the multi-view blocks, shapes, weights."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from groupmatch.connecting import connect_group
+from groupmatch.errors import GroupmatchError
+from groupmatch.models.comatcher import (
+    CoMatcher,
+    SourceCrossBlock,
+    correlate,
+    group_inputs,
+    match_group,
+    match_group_matches0,
+    mates_tensor,
+    pair_matcher,
+    theta_schedule,
+)
+from groupmatch.models.lightglue import LightGlue, apply_rotary, pad_features
+
+SCENE = Path(__file__).parents[1].parent / "shared" / "datasets" / "fountain-P11"
+NO_ADAPT = {"depth_confidence": -1, "width_confidence": -1}
+OUT_KEYS = ("matches0", "matches1", "matching_scores0", "matching_scores1", "log_assignment")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """The test machines' cores are shared: oversubscribed threads make torch many times slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def subset(f: dict, n: int) -> dict:
+    return {**f, "keypoints": f["keypoints"][:n], "descriptors": f["descriptors"][:n]}
+
+
+@pytest.fixture(scope="module")
+def group():
+    """DISK features (256 points) of fountain-P11 images 0-4 at 512 px: sources 0-3 (cut to
+    different sizes), target 4, and the sources' intra-group tracks from LightGlue."""
+    if not SCENE.is_dir():
+        pytest.skip("shared datasets are missing")
+    from groupmatch.features.disk import DISK
+
+    extractor = DISK({"max_keypoints": 256}, device="cpu")
+    feats = []
+    for k in range(5):
+        image = cv2.cvtColor(cv2.imread(str(SCENE / "images" / f"{k:04d}.jpg")), cv2.COLOR_BGR2RGB)
+        h, w = image.shape[:2]
+        s = 512 / max(h, w)
+        small = cv2.resize(image, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+        f = extractor(small)
+        f["image_size"] = np.array([small.shape[1], small.shape[0]], np.int64)
+        feats.append(f)
+    sources = [feats[0], subset(feats[1], 200), feats[2], subset(feats[3], 230)]
+    lightglue = LightGlue(NO_ADAPT).eval()
+    track_ids, _ = connect_group(sources, pair_matcher(lightglue))
+    return {"sources": sources, "target": feats[4], "tracks": track_ids, "lightglue": lightglue}
+
+
+def lightglue_pair(model: LightGlue, f0: dict, f1: dict, dtype: torch.dtype) -> dict:
+    data = {}
+    for i, f in enumerate((f0, f1)):
+        data.update({f"{k}{i}": v.to(dtype) for k, v in pad_features([f]).items() if k != "mask"})
+    if dtype != torch.float32:
+        model = copy.deepcopy(model).to(dtype)
+    with torch.inference_mode():
+        return model(data)
+
+
+def run(model: CoMatcher, data: dict, dtype: torch.dtype = torch.float32) -> dict:
+    data = {k: v.to(dtype) if v.is_floating_point() else v for k, v in data.items()}
+    with torch.inference_mode():
+        return model.to(dtype)(data)
+
+
+def set_gates(model: CoMatcher, value: float) -> None:
+    with torch.no_grad():
+        for block in (*model.source_cross, *model.target_cross):
+            block.gate.fill_(value)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
+@pytest.mark.parametrize(
+    "conf",
+    [
+        {"correlation": False, "multiview": False},
+        {"correlation": False, "skip_zero_gates": False},  # zero-gate blocks computed
+    ],
+    ids=["trunk", "zero-gates"],
+)
+def test_zero_gates_without_correlation_equal_parallel_lightglue(group, conf, dtype):
+    model = CoMatcher(conf).eval()
+    pred = run(model, group_inputs(group["target"], group["sources"], group["tracks"]), dtype)
+    tol = 1e-9 if dtype == torch.float64 else 1e-4  # log values reach -50: relative too
+    for k, f in enumerate(group["sources"]):
+        ref = lightglue_pair(group["lightglue"], f, group["target"], dtype)
+        n = len(f["keypoints"])
+        assert (ref["matches0"] > -1).sum() > 40
+        assert torch.equal(pred["matches0"][k, :n], ref["matches0"][0])
+        assert torch.equal(pred["matches1"][k], ref["matches1"][0])
+        assert (pred["matches0"][k, n:] == -1).all()
+        for key in ("matching_scores0", "matching_scores1"):
+            got = pred[key][k, :n] if key.endswith("0") else pred[key][k]
+            torch.testing.assert_close(got, ref[key][0], atol=tol, rtol=0)
+        log = pred["log_assignment"][k]
+        expected = ref["log_assignment"][0]
+        torch.testing.assert_close(log[:n, :-1], expected[:n, :-1], atol=tol, rtol=tol)
+        torch.testing.assert_close(log[:n, -1], expected[:n, -1], atol=tol, rtol=tol)
+        torch.testing.assert_close(log[-1], expected[-1], atol=tol, rtol=tol)
+        assert torch.isinf(log[n:-1, :-1]).all()
+
+
+def test_one_source_is_lightglue(group):
+    model = CoMatcher().eval()  # correlation and multiview on: nothing to share with one source
+    source, target = group["sources"][1], group["target"]
+    got = match_group(model, target, [source], [np.full(len(source["keypoints"]), -1)])
+    ref = lightglue_pair(group["lightglue"], source, target, torch.float32)
+    m0 = ref["matches0"][0].numpy()
+    np.testing.assert_array_equal(got[0][0], np.stack([np.flatnonzero(m0 > -1), m0[m0 > -1]], 1))
+    np.testing.assert_allclose(got[0][1], ref["matching_scores0"][0].numpy()[m0 > -1], atol=1e-5)
+
+
+def test_mates_tensor_from_tracks():
+    tracks = [np.array([0, -1, 1]), np.array([1, 0]), np.array([-1, -1, -1, 0])]
+    mates = mates_tensor(tracks)
+    assert mates.shape == (3, 3, 4)
+    assert mates[0, 1].tolist() == [1, -1, 0, -1]  # track 0 is point 1 of source 1
+    assert mates[0, 2].tolist() == [3, -1, -1, -1]
+    assert mates[2, 0].tolist() == [-1, -1, -1, 0]
+    assert (mates[torch.arange(3), torch.arange(3)] == -1).all()
+
+
+def test_correlation_mixing_formula():
+    # Two sources, 3 points each, 1 head, 2 target points. Point 0 of source 0 has mate 2 in
+    # source 1; source 1's point 2 has mate 0 in source 0.
+    probs = torch.tensor(
+        [
+            [[[0.9, 0.1], [0.5, 0.5], [0.3, 0.7]]],
+            [[[0.6, 0.4], [0.2, 0.8], [0.1, 0.9]]],
+        ]
+    )
+    conf = torch.tensor([[0.25, 0.9, 0.5], [0.3, 0.2, 0.75]])
+    mates = torch.full((2, 2, 3), -1)
+    mates[0, 1, 0] = 2
+    mates[1, 0, 2] = 0
+    affected = torch.tensor([[True, False, False], [False, False, True]])
+    out = correlate(probs, conf, mates, affected)
+    # alpha'_00 = 0.25 * (0.9, 0.1) + 0.75 * (0.1, 0.9) (one mate: its weight c_v / c_v = 1)
+    expected = probs.clone()
+    expected[0, 0, 0] = torch.tensor([0.25 * 0.9 + 0.75 * 0.1, 0.25 * 0.1 + 0.75 * 0.9])
+    expected[1, 0, 2] = torch.tensor([0.75 * 0.1 + 0.25 * 0.9, 0.75 * 0.9 + 0.25 * 0.1])
+    torch.testing.assert_close(out, expected, atol=1e-7, rtol=0)
+    # Three views: the mates are weighted by their confidences.
+    probs3 = torch.tensor([[[[1.0, 0.0]]], [[[0.0, 1.0]]], [[[0.5, 0.5]]]])
+    conf3 = torch.tensor([[0.5], [0.2], [0.6]])
+    mates3 = torch.full((3, 3, 1), -1)
+    mates3[0, 1, 0] = mates3[0, 2, 0] = 0
+    out3 = correlate(probs3, conf3, mates3, torch.tensor([[True], [False], [False]]))
+    mix = (
+        0.5 * torch.tensor([1.0, 0.0]) + 0.5 * (0.2 * probs3[1, 0, 0] + 0.6 * probs3[2, 0, 0]) / 0.8
+    )
+    torch.testing.assert_close(out3[0, 0, 0], mix, atol=1e-7, rtol=0)
+    torch.testing.assert_close(out3[1:], probs3[1:])
+
+
+def test_correlated_cross_attention_matches_full_probabilities(group):
+    """The forward's row-subset computation equals mixing the full distributions."""
+    torch.manual_seed(0)
+    block = group["lightglue"].transformers[3].cross_attn
+    m, n, t = 3, 20, 15
+    x_s, x_t = torch.randn(m, n, 256), torch.randn(m, t, 256)
+    mates = torch.full((m, m, n), -1)
+    mates[0, 1, :5], mates[1, 0, torch.arange(5)] = torch.arange(5), torch.arange(5)
+    mates[0, 2, 3], mates[2, 0, 7] = 7, 3
+    conf = torch.rand(m, n)
+    affected = (conf < 0.7) & (mates >= 0).any(1)
+    assert affected.sum() >= 2
+    with torch.no_grad():
+        got_s, got_t = CoMatcher._correlated_cross(block, x_s, x_t, None, mates, conf, affected)
+        qk_s, _ = block.project(x_s)
+        qk_t, v_t = block.project(x_t)
+        probs = correlate(block.attention_probs(qk_s, qk_t), conf, mates, affected)
+        ref_s = block.update(x_s, block.aggregate(probs, v_t))
+        _, ref_t = block(x_s, x_t)
+    torch.testing.assert_close(got_s, ref_s, atol=1e-5, rtol=0)
+    torch.testing.assert_close(got_t, ref_t, atol=1e-5, rtol=0)
+
+
+def test_source_cross_geometric_constraint():
+    torch.manual_seed(0)
+    m, n, d = 3, 12, 32
+    block = SourceCrossBlock(d, 4).eval()
+    lightglue = LightGlue(weights=False, descriptor_dim=d, num_heads=4, n_layers=1)
+    x = torch.randn(m, n, d)
+    enc = lightglue.posenc(torch.rand(m, n, 2) * 2 - 1)
+    mates = torch.full((m, m, n), -1)
+    mates[0, 1, :6] = torch.randperm(n)[:6]
+    mates[2, 0, 4:9] = torch.arange(5)
+    mask = torch.ones(m, n, dtype=torch.bool)
+    mask[1, 10:] = False
+    with torch.no_grad():
+        got = block.message(x, enc, mask, mates, geometric=True)
+        plain = block.message(x, enc, mask, mates, geometric=False)
+        q, k, v = block.qkv(x)
+        expected = torch.zeros(m, 4, n, d // 4)
+        for i in range(m):
+            for j in range(m):
+                if i == j:
+                    continue
+                w = mates[i, j]
+                rot_q = apply_rotary(enc[:, j : j + 1, :, w.clamp(min=0)], q[i : i + 1])[0]
+                rot_k = apply_rotary(enc[:, j : j + 1], k[j : j + 1])[0]
+                logits = (
+                    torch.where(
+                        (w >= 0)[None, :, None], rot_q @ rot_k.transpose(-1, -2), q[i] @ k[j].mT
+                    )
+                    / (d // 4) ** 0.5
+                )
+                logits = logits.masked_fill(~mask[j][None, None], -float("inf"))
+                expected[i] += logits.softmax(-1) @ v[j] / (m - 1)
+        expected = block.out_proj(expected.transpose(1, 2).flatten(-2))
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=0)
+    # Rows with a mate change; source 1 has no mates, so its rows are the plain ones.
+    assert (got[0, :6] - plain[0, :6]).abs().amax() > 1e-3
+    torch.testing.assert_close(got[1], plain[1], atol=1e-6, rtol=0)
+
+
+def test_multiview_blocks_and_correlation_change_the_output(group):
+    data = group_inputs(group["target"], group["sources"], group["tracks"])
+    base = run(CoMatcher({"correlation": False}).eval(), data)
+    gated = CoMatcher({"correlation": False}).eval()
+    set_gates(gated, 0.5)
+    out = run(gated, data)
+    assert (out["log_assignment"] - base["log_assignment"]).abs()[
+        :, :-1, :-1
+    ].nan_to_num().max() > 0.1
+    # Correlation with every point under the threshold mixes every point that has mates.
+    corr = run(CoMatcher({"multiview": False, "theta": (1.0, 1.0)}).eval(), data)
+    changed = (corr["matching_scores0"] - base["matching_scores0"]).abs() > 1e-4
+    assert changed.sum() > 20
+    # Points without mates in any source see only changed context through the target.
+    assert corr["confidences"].shape == (8, 4, 256)
+
+
+def test_geometric_switch_changes_trained_model(group):
+    data = group_inputs(group["target"], group["sources"], group["tracks"])
+    model = CoMatcher({"correlation": False}).eval()
+    set_gates(model, 0.5)
+    geo = run(model, data)
+    model.conf["geometric"] = False
+    plain = run(model, data)
+    diff = (geo["log_assignment"] - plain["log_assignment"])[:, :-1, :-1].nan_to_num()
+    assert diff.abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 5])
+def test_group_sizes_and_padding(group, m):
+    """Any M runs; padded points never match and do not change real points' results."""
+    sources = (group["sources"] + [subset(group["sources"][0], 150)])[:m]
+    tracks = (group["tracks"] + [group["tracks"][0][:150]])[:m]
+    model = CoMatcher({"theta": (0.95, 0.99)}).eval()
+    set_gates(model, 0.3)
+    data = group_inputs(group["target"], sources, tracks)
+    pred = run(model, data)
+    n = data["keypoints_s"].shape[1]
+    assert pred["matches0"].shape == (m, n) and pred["log_assignment"].shape == (m, n + 1, 257)
+    # Extra padding with garbage positions and descriptors.
+    pad = 17
+    padded = dict(data)
+    padded["keypoints_s"] = torch.cat([data["keypoints_s"], torch.rand(m, pad, 2) * 500], 1)
+    padded["descriptors_s"] = torch.cat([data["descriptors_s"], torch.randn(m, pad, 128)], 1)
+    padded["mask_s"] = torch.cat([data["mask_s"], torch.zeros(m, pad, dtype=torch.bool)], 1)
+    padded["mates"] = torch.cat([data["mates"], torch.randint(0, n, (m, m, pad))], 2)
+    out = run(model, padded)
+    assert (out["matches0"][:, n:] == -1).all() and (out["matching_scores0"][:, n:] == 0).all()
+    assert not (out["matches1"] >= n).any()
+    for k, f in enumerate(sources):
+        nk = len(f["keypoints"])
+        assert (pred["matches0"][k, nk:] == -1).all()
+        assert torch.equal(out["matches0"][k, :nk], pred["matches0"][k, :nk])
+        torch.testing.assert_close(
+            out["matching_scores0"][k, :nk], pred["matching_scores0"][k, :nk], atol=1e-4, rtol=0
+        )
+        assert (pred["matches0"][k] > -1).sum() > 20
+
+
+def test_empty_images_and_no_tracks(group):
+    model = CoMatcher().eval()
+    set_gates(model, 0.3)
+    s, t = group["sources"], group["target"]
+    # A source without keypoints among others, and no tracks at all.
+    result = match_group(model, t, [s[0], subset(s[1], 0), s[2]], None)
+    assert result[1][0].shape == (0, 2) and len(result[0][0]) > 40 and len(result[2][0]) > 40
+    dense = match_group_matches0(model, t, [s[0], subset(s[1], 0), s[2]], None)
+    assert dense[0][0].dtype == np.int32 and dense[0][0].shape == (256,)
+    assert np.array_equal(np.flatnonzero(dense[0][0] > -1), result[0][0][:, 0])
+    # A target without keypoints, and sources all empty.
+    for target, sources in ((subset(t, 0), s[:2]), (t, [subset(s[0], 0), subset(s[1], 0)])):
+        out = match_group(model, target, sources, None)
+        assert all(m.shape == (0, 2) and sc.shape == (0,) for m, sc in out)
+    assert match_group(model, t, [], None) == []
+    with pytest.raises(GroupmatchError, match="track ids"):
+        match_group(model, t, s[:2], [np.zeros(3, np.int64), np.zeros(3, np.int64)])
+
+
+def test_multiview_state_dict_round_trip(tmp_path):
+    torch.manual_seed(0)
+    model = CoMatcher(gate_init=0.1)
+    state = model.multiview_state_dict()
+    assert state and all(k.startswith(("source_cross.", "target_cross.")) for k in state)
+    assert len([k for k in state if k.endswith(".gate")]) == 18
+    assert torch.equal(state["source_cross.0.gate"], torch.full((256,), 0.1))
+    path = tmp_path / "mv.pth"
+    torch.save(state, path)
+    loaded = CoMatcher(mv_weights=str(path))
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in state.items())
+    assert torch.equal(
+        loaded.lightglue.transformers[2].self_attn.Wqkv.weight,
+        model.lightglue.transformers[2].self_attn.Wqkv.weight,
+    )
+    torch.save({**state, "extra": torch.zeros(1)}, path)
+    with pytest.raises(GroupmatchError, match="unexpected"):
+        CoMatcher(mv_weights=str(path))
+
+
+def test_conf_checks():
+    assert theta_schedule((0.5, 0.9), 9) == pytest.approx([0.0, *np.linspace(0.5, 0.9, 8)])
+    assert theta_schedule([0.1] * 8, 9)[1:] == [0.1] * 8
+    with pytest.raises(GroupmatchError, match="theta"):
+        theta_schedule([0.1, 0.2, 0.3], 9)
+    with pytest.raises(GroupmatchError, match="unknown CoMatcher options: gates"):
+        CoMatcher(gates=1)
