@@ -16,11 +16,17 @@ from groupmatch.errors import GroupmatchError
 logger = logging.getLogger("groupmatch")
 
 
-def _setup_logging(verbose: bool = False) -> None:
+def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
+    """Messages to stderr as ``groupmatch: ...``; --quiet keeps warnings and errors only."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("groupmatch: %(message)s"))
-    logger.handlers[:] = [handler]
-    logger.setLevel(logging.DEBUG if verbose else logging.INFO)
+    handler.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
+    logger.handlers[:] = [
+        h
+        for h in logger.handlers
+        if not isinstance(h, logging.StreamHandler) or isinstance(h, logging.FileHandler)
+    ] + [handler]
+    logger.setLevel(logging.DEBUG)
     logger.propagate = False
 
 
@@ -29,7 +35,7 @@ def friendly_errors(func):
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        _setup_logging()
+        setup_logging()
         try:
             return func(*args, **kwargs)
         except GroupmatchError as exc:

@@ -13,7 +13,7 @@ import click
 
 from groupmatch.errors import GroupmatchError
 
-from .common import friendly_errors
+from .common import friendly_errors, setup_logging
 
 logger = logging.getLogger("groupmatch")
 
@@ -60,12 +60,19 @@ FEATURES = click.Choice(["disk", "sift"])
 @click.option("--resize-max", type=int, help="Longest image side for feature extraction.")
 @click.option("--matcher", type=click.Choice(["comatcher", "lightglue", "nn"]))
 @click.option("--pairs", type=click.Choice(["retrieval", "exhaustive"]), help="Which pairs.")
+@click.option("--pairs-file", help="hloc pairs list (name0 name1 a line): match only these.")
+@click.option("--image-list", help="File of image names (one a line): use only these.")
+@click.option("--mapper", type=click.Choice(["incremental", "global"]), help="COLMAP or GLOMAP.")
 @click.option("--camera-model", help="COLMAP camera model of one known, shared camera.")
 @click.option("--camera-params", help='Its parameters in COLMAP\'s order, e.g. "f,cx,cy".')
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]))
 @click.option("--seed", type=int)
 @click.option("--overwrite", is_flag=True, help="Replace groupmatch's files in OUT and start over.")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@click.option(
+    "--weights", help="Another checkpoint: LightGlue's, or CoMatcher's multi-view blocks."
+)
+@click.option("--quiet", is_flag=True, help="No progress bars, warnings and errors only.")
+@click.option("--verbose", is_flag=True, help="Debug messages too.")
 @friendly_errors
 def reconstruct(
     images,
@@ -76,17 +83,30 @@ def reconstruct(
     resize_max,
     matcher,
     pairs,
+    pairs_file,
+    image_list,
+    mapper,
+    weights,
     camera_model,
     camera_params,
     device,
     seed,
     overwrite,
     quiet,
+    verbose,
 ):
     """Reconstruct the photos in IMAGES into OUT (resumes a stopped run)."""
     from groupmatch.config import load_config
     from groupmatch.pipeline import reconstruct as run
 
+    setup_logging(verbose=verbose, quiet=quiet)
+    if pairs_file is not None:
+        pairs = "file"
+        pairs_file = str(Path(pairs_file).resolve())
+    if image_list is not None:
+        image_list = str(Path(image_list).resolve())
+    if weights is not None:
+        weights = str(Path(weights).resolve())
     config = load_config(
         config_path,
         _overrides(
@@ -95,6 +115,10 @@ def reconstruct(
             features__resize_max=resize_max,
             matcher__type=matcher,
             pairs__mode=pairs,
+            pairs__file=pairs_file,
+            image_list=image_list,
+            mapping__mapper=mapper,
+            matcher__weights=weights,
             camera__model=camera_model,
             camera__params=camera_params,
             device=device,

@@ -26,7 +26,8 @@ class FeaturesConfig:
 
 @dataclass
 class PairsConfig:
-    mode: str = "retrieval"  # retrieval | exhaustive
+    mode: str = "retrieval"  # retrieval | exhaustive | file
+    file: str | None = None  # mode file: hloc's "name0 name1" list of the pairs to match
     min_overlap: float = 0.1
     top_k: int = 20
 
@@ -61,7 +62,7 @@ class VerificationConfig:
 
 @dataclass
 class MappingConfig:
-    mapper: str = "incremental"
+    mapper: str = "incremental"  # incremental | global
 
 
 @dataclass
@@ -73,6 +74,7 @@ class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    image_list: str | None = None  # a file of image names (one a line) to use, not all
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
 
@@ -82,10 +84,10 @@ class Config:
 
 CHOICES = {
     ("features", "type"): ("disk", "sift"),
-    ("pairs", "mode"): ("retrieval", "exhaustive"),
+    ("pairs", "mode"): ("retrieval", "exhaustive", "file"),
     ("grouping", "score_norm"): ("group", "degree"),
     ("matcher", "type"): ("comatcher", "lightglue", "nn"),
-    ("mapping", "mapper"): ("incremental",),
+    ("mapping", "mapper"): ("incremental", "global"),
     ("device",): ("auto", "cpu", "cuda"),
 }
 

@@ -30,20 +30,40 @@ def mapper_options(
     return opts
 
 
-def reconstruct_incremental(
+def global_options(num_images: int, seed: int = 0) -> pycolmap.GlobalPipelineOptions:
+    opts = pycolmap.GlobalPipelineOptions()
+    opts.random_seed = seed
+    opts.mapper.random_seed = seed
+    opts.min_model_size = max(2, min(3, num_images))
+    return opts
+
+
+MAPPERS = ("incremental", "global")
+
+
+def reconstruct(
     database_path: Path,
     image_dir: Path,
     sparse_dir: Path,
     num_images: int,
     seed: int = 0,
     fix_intrinsics: bool = False,
+    mapper: str = "incremental",
 ) -> list[pycolmap.Reconstruction]:
-    """Run the mapper and write the models, largest first, to ``sparse_dir/<k>`` (binary)."""
+    """Run the mapper and write the models, largest first, to ``sparse_dir/<k>`` (binary).
+
+    ``incremental`` is COLMAP's mapper; ``global`` is GLOMAP's (pycolmap.global_mapping), faster
+    on large collections. A known camera stays fixed in the incremental mapper.
+    """
     tmp = sparse_dir.with_name(sparse_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    opts = mapper_options(num_images, seed, fix_intrinsics)
-    models = pycolmap.incremental_mapping(database_path, image_dir, tmp / "raw", opts)
+    if mapper == "global":
+        opts = global_options(num_images, seed)
+        models = pycolmap.global_mapping(database_path, image_dir, tmp / "raw", opts)
+    else:
+        opts = mapper_options(num_images, seed, fix_intrinsics)
+        models = pycolmap.incremental_mapping(database_path, image_dir, tmp / "raw", opts)
     ranked = sorted(models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
     for k, rec in enumerate(ranked):
         (tmp / str(k)).mkdir()

@@ -23,7 +23,8 @@ from .errors import GroupmatchError
 from .features import extract
 from .images import list_images
 from .io import read_pairs, write_pairs
-from .mapping import finite_or_none, model_stats, reconstruct_incremental
+from .mapping import MAPPERS, finite_or_none, model_stats
+from .mapping import reconstruct as reconstruct_models
 from .matching import FeatureCache, match_pairs
 
 logger = logging.getLogger("groupmatch")
@@ -94,6 +95,22 @@ def prepare_output(image_dir: Path, out_dir: Path, config: Config, overwrite: bo
 
 
 @contextmanager
+def log_to_file(path: Path):
+    """Copy every groupmatch message (debug included) to ``path`` for the duration."""
+    handler = logging.FileHandler(path, encoding="utf-8")
+    handler.setLevel(logging.DEBUG)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logger.addHandler(handler)
+    if logger.level == logging.NOTSET or logger.level > logging.DEBUG:
+        logger.setLevel(logging.DEBUG)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        handler.close()
+
+
+@contextmanager
 def timed(timings: dict, stage: str):
     start = time.perf_counter()
     yield
@@ -160,12 +177,60 @@ def stage_overlap(features_path: Path, out_dir: Path, config: Config) -> list[tu
         out_dir,
         {"min_overlap": config.pairs.min_overlap, "top_k": config.pairs.top_k, "seed": config.seed},
     )
+    names = paths["images"].read_text(encoding="utf-8").splitlines()
     if config.pairs.mode == "exhaustive":
-        names = paths["images"].read_text().splitlines()
         pairs = exhaustive_pairs(names)
-        if read_pairs(paths["pairs"]) != pairs:
-            write_pairs(paths["pairs"], pairs)
-    return read_pairs(paths["pairs"])
+    elif config.pairs.mode == "file":
+        pairs = read_pairs_file(config.pairs.file, set(names))
+    else:
+        return read_pairs(paths["pairs"])
+    if read_pairs(paths["pairs"]) != pairs:
+        write_pairs(paths["pairs"], pairs)
+    return pairs
+
+
+def read_pairs_file(path: str | None, names: set[str]) -> list[tuple[str, str]]:
+    """A user's pairs file, checked against the images; each pair once, in the file's order."""
+    if not path:
+        raise GroupmatchError("pairs mode 'file' needs a file: pass --pairs-file PAIRS.txt")
+    try:
+        pairs = read_pairs(path)
+    except OSError as exc:
+        raise GroupmatchError(f"cannot read pairs file {path}: {exc.strerror}") from None
+    except ValueError as exc:
+        raise GroupmatchError(f"{exc}: fix the line") from None
+    out, seen = [], set()
+    for a, b in pairs:
+        for name in (a, b):
+            if name not in names:
+                raise GroupmatchError(
+                    f"pairs file {path} names {name!r}, which is not among the readable images"
+                )
+        key = tuple(sorted((a, b)))
+        if a != b and key not in seen:
+            seen.add(key)
+            out.append((a, b))
+    return out
+
+
+def read_image_list(path: str, available: list[str]) -> list[str]:
+    """The images named in ``path`` (one relative name a line), in the folder's order."""
+    try:
+        wanted = [
+            line.strip()
+            for line in Path(path).read_text(encoding="utf-8").splitlines()
+            if line.strip()
+        ]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise GroupmatchError(f"cannot read image list {path}: {exc}") from None
+    missing = sorted(set(wanted) - set(available))
+    if missing:
+        raise GroupmatchError(
+            f"image list {path} names {len(missing)} image(s) not in the folder, e.g. "
+            f"{missing[0]!r}: fix the list (names are relative to the image folder)"
+        )
+    keep = set(wanted)
+    return [n for n in available if n in keep]
 
 
 def stage_grouping(out_dir: Path, names: list[str], config: Config) -> list[list[str]]:
@@ -207,7 +272,24 @@ def reconstruct(
     config = config or Config()
     known_camera = parse_camera(config.camera.model, config.camera.params)
     names = list_images(image_dir)
+    if config.image_list:
+        names = read_image_list(config.image_list, names)
+    if config.mapping.mapper not in MAPPERS:
+        raise GroupmatchError(f"unknown mapper {config.mapping.mapper!r}: use {', '.join(MAPPERS)}")
     prepare_output(image_dir, out_dir, config, overwrite)
+    with log_to_file(out_dir / "log.txt"):
+        logger.debug("reconstruct %s -> %s: %s", image_dir, out_dir, config.to_dict())
+        return _run_stages(image_dir, out_dir, config, names, known_camera, progress)
+
+
+def _run_stages(
+    image_dir: Path,
+    out_dir: Path,
+    config: Config,
+    names: list[str],
+    known_camera,
+    progress: bool,
+) -> dict:
     summary_path = out_dir / "summary.json"
     if summary_path.exists() and (out_dir / "sparse").is_dir():
         return json.loads(summary_path.read_text())
@@ -304,13 +386,14 @@ def reconstruct(
             logger.info("verified %d of %d pairs", stats["verified"], stats["pairs"])
 
     with timed(timings, "mapping"):
-        models = reconstruct_incremental(
+        models = reconstruct_models(
             database_path,
             image_dir,
             out_dir / "sparse",
             len(names),
             seed=config.seed,
             fix_intrinsics=known_camera is not None,
+            mapper=config.mapping.mapper,
         )
 
     summary = model_stats(models[0] if models else None, len(names))

@@ -1,0 +1,62 @@
+"""The Python API mirrors the CLI: same stage functions, a typed reconstruct."""
+
+import inspect
+
+import pytest
+
+import groupmatch
+
+
+def test_api_names_resolve_to_the_stage_functions():
+    from groupmatch import features, pipeline, retrieval
+
+    assert groupmatch.reconstruct is pipeline.reconstruct
+    assert groupmatch.extract_features is features.extract
+    assert groupmatch.estimate_overlap is retrieval.run
+    for name in groupmatch.__all__:
+        obj = getattr(groupmatch, name)
+        assert obj.__doc__, name
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        groupmatch.nope  # noqa: B018
+
+
+def test_reconstruct_signature_is_typed():
+    sig = inspect.signature(groupmatch.reconstruct)
+    assert list(sig.parameters) == ["image_dir", "out_dir", "config", "overwrite", "progress"]
+    assert sig.return_annotation in (dict, "dict")
+
+
+def test_pairs_file_and_image_list(tmp_path, synth_scene):
+    names = ["000.png", "001.png", "002.png", "003.png"]
+    (tmp_path / "list.txt").write_text("\n".join(names) + "\n")
+    (tmp_path / "pairs.txt").write_text("000.png 001.png\n001.png 002.png\n002.png 003.png\n")
+    config = groupmatch.load_config(
+        None,
+        {
+            "features": {"type": "sift", "max_keypoints": 1024},
+            "matcher": {"type": "nn"},
+            "image_list": str(tmp_path / "list.txt"),
+            "pairs": {"mode": "file", "file": str(tmp_path / "pairs.txt")},
+        },
+    )
+    summary = groupmatch.reconstruct(
+        synth_scene / "images", tmp_path / "out", config, progress=False
+    )
+    assert summary["total"] == 4 and summary["pairs"] == 3
+    assert (tmp_path / "out" / "pairs.txt").read_text() == (tmp_path / "pairs.txt").read_text()
+    assert "reconstruct" in (tmp_path / "out" / "log.txt").read_text()
+
+
+def test_pairs_file_with_unknown_image(tmp_path, synth_scene):
+    (tmp_path / "pairs.txt").write_text("000.png nope.png\n")
+    config = groupmatch.load_config(
+        None,
+        {
+            "features": {"type": "sift", "max_keypoints": 256},
+            "matcher": {"type": "nn"},
+            "image_list": None,
+            "pairs": {"mode": "file", "file": str(tmp_path / "pairs.txt")},
+        },
+    )
+    with pytest.raises(groupmatch.GroupmatchError, match="names 'nope.png'"):
+        groupmatch.reconstruct(synth_scene / "images", tmp_path / "out", config, progress=False)
