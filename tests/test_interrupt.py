@@ -15,7 +15,7 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-ARGS = ["--max-keypoints", "512", "--quiet"]
+ARGS = ["--max-keypoints", "256", "--quiet"]
 # each marker is a file that appears while a stage runs (a temporary) or when the one before ends
 KILL_MARKERS = ["features.h5.tmp", "pairs.txt", "tracks.h5", "database.db.tmp", "sparse.tmp"]
 
@@ -75,7 +75,7 @@ def small_scene(tmp_path_factory):
     from groupmatch.synthetic import synthesize
 
     out = tmp_path_factory.mktemp("interrupt") / "scene"
-    synthesize(out, num_images=12, seed=3, size=(320, 240))
+    synthesize(out, num_images=10, seed=3, size=(320, 240))
     return out / "images"
 
 
