@@ -73,7 +73,7 @@ def run_colmap(images: Path, gt: Path, out: Path, max_side: int) -> dict:
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0
     pycolmap.match_exhaustive(out / "database.db", verification_options=verification)
-    timings["matching"] = time.perf_counter() - t
+    timings["matching"] = time.perf_counter() - t  # extraction-free: matching + verification
     t = time.perf_counter()
     n = len(list(images.iterdir()))
     models = pycolmap.incremental_mapping(
@@ -81,18 +81,30 @@ def run_colmap(images: Path, gt: Path, out: Path, max_side: int) -> dict:
     )
     timings["mapping"] = time.perf_counter() - t
     best = max(models, key=lambda k: models[k].num_reg_images())
-    return {"model": out / "sparse" / str(best), "timings": timings, "pairs": n * (n - 1) // 2}
+    pairs = n * (n - 1) // 2
+    return {
+        "model": out / "sparse" / str(best),
+        "timings": timings,
+        "pairs": pairs,
+        "ms_per_pair": 1000 * timings["matching"] / pairs,
+    }
 
 
 def run_groupmatch(
-    images: Path, gt: Path, out: Path, method: str, max_side: int, features_from: Path | None
+    images: Path,
+    gt: Path,
+    out: Path,
+    method: str,
+    max_side: int,
+    max_keypoints: int | None,
+    features_from: Path | None,
 ) -> dict:
     features, matcher = method.split("+")
     model, params = known_camera(gt)
     config = load_config(
         None,
         {
-            "features": {"type": features, "resize_max": max_side},
+            "features": {"type": features, "resize_max": max_side, "max_keypoints": max_keypoints},
             "matcher": {"type": matcher},
             "camera": {"model": model, "params": params},
         },
@@ -104,7 +116,15 @@ def run_groupmatch(
         save_config(config, out / "config.yaml")
         shutil.copyfile(features_from, out / "features.h5")
     summary = reconstruct(images, out, config, progress=False)
-    return {"model": out / "sparse" / "0", "timings": summary["timings"], "pairs": summary["pairs"]}
+    return {
+        "model": out / "sparse" / "0",
+        "timings": summary["timings"],
+        "pairs": summary["pairs"],
+        # connecting matches the intra-group pairs, matching the others: both are matching time
+        "ms_per_pair": 1000
+        * (summary["timings"].get("matching", 0) + summary["timings"].get("connecting", 0))
+        / max(summary["pairs"], 1),
+    }
 
 
 def main() -> None:
@@ -112,6 +132,7 @@ def main() -> None:
     parser.add_argument("--scenes", nargs="+", default=[*REAL_SCENES, *SYNTH_SCENES])
     parser.add_argument("--methods", nargs="+", default=["colmap", "sift+nn", "disk+nn"])
     parser.add_argument("--max-side", type=int, default=1600)
+    parser.add_argument("--max-keypoints", type=int, default=None, help="default: per extractor")
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench")
     parser.add_argument("--json", type=Path, help="Also write the rows as JSON here.")
     args = parser.parse_args()
@@ -119,10 +140,10 @@ def main() -> None:
     rows = []
     header = (
         "| scene | method | registered | 3D points | track length | rot. err. median (deg) "
-        "| AUC@5 | AUC@10 | time per stage (s) |"
+        "| AUC@5 | AUC@10 | matching ms/pair | time per stage (s) |"
     )
     print(header)
-    print("|" + "---|" * 9)
+    print("|" + "---|" * 10)
     for scene in args.scenes:
         images, gt = scene_dirs(scene, args.work)
         features_of: dict[str, Path] = {}
@@ -134,7 +155,13 @@ def main() -> None:
             else:
                 kind = method.split("+")[0]
                 result = run_groupmatch(
-                    images, gt, out, method, args.max_side, features_of.get(kind)
+                    images,
+                    gt,
+                    out,
+                    method,
+                    args.max_side,
+                    args.max_keypoints,
+                    features_of.get(kind),
                 )
                 features_of.setdefault(kind, out / "features.h5")
             wall = time.perf_counter() - start
@@ -147,7 +174,8 @@ def main() -> None:
                 f"| {scene} | {method} | {metrics['registered']}/{metrics['total']} "
                 f"| {metrics['num_points3D']} | {metrics['mean_track_length']:.2f} "
                 f"| {metrics['rot_err_median_deg']:.3f} | {metrics['auc5']:.1f} "
-                f"| {metrics['auc10']:.1f} | {stages} (total {wall:.0f}) |",
+                f"| {metrics['auc10']:.1f} | {result.get('ms_per_pair', float('nan')):.0f} "
+                f"| {stages} (total {wall:.0f}) |",
                 flush=True,
             )
     if args.json:
