@@ -34,6 +34,7 @@ OUTPUT_FILES = (
     "state.json",
     "features.h5",
     "overlap.npy",
+    "overlap.json",
     "images.txt",
     "pairs.txt",
     "groups.json",
@@ -124,7 +125,8 @@ def _sync_image_list(out_dir: Path, image_dir: Path, names: list[str]) -> None:
     if state.get("images") != names:
         remove_outputs(
             out_dir,
-            ("overlap.npy", "images.txt", "pairs.txt", "groups.json", "tracks.h5", "database.db")
+            ("overlap.npy", "overlap.json", "images.txt", "pairs.txt", "groups.json", "tracks.h5")
+            + ("database.db",)
             + ("sparse", "summary.json", "report.html", "report"),
         )
     new_state = {"images": names, "image_dir": str(image_dir.resolve())}
