@@ -7,6 +7,7 @@ errors that list the valid keys. The effective configuration is saved as ``OUT/c
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import asdict, dataclass, field, fields
@@ -133,6 +134,46 @@ def _merge(obj, data: dict, where: str, source: str):
         setattr(obj, key, value)
 
 
+def validate(config: Config, source: str) -> Config:
+    """Values in range (types are checked on merge); GroupmatchError names the key."""
+
+    def need(ok: bool, key: str, what: str) -> None:
+        if not ok:
+            raise GroupmatchError(f"{source}: {key} must be {what}, got {_get(config, key)!r}")
+
+    for f in fields(config):
+        value = getattr(config, f.name)
+        items = asdict(value).items() if dataclasses.is_dataclass(value) else [(None, value)]
+        for k, v in items:
+            key = f"{f.name}.{k}" if k else f.name
+            if isinstance(v, float):
+                need(math.isfinite(v), key, "a finite number")
+    g = config.grouping
+    need(0 <= g.theta_min <= 1, "grouping.theta_min", "in [0, 1]")
+    need(0 <= g.theta_max <= 1, "grouping.theta_max", "in [0, 1]")
+    need(g.theta_min < g.theta_max, "grouping.theta_min", "below grouping.theta_max")
+    need(g.max_size >= 1, "grouping.max_size", "at least 1")
+    need(0 <= config.pairs.min_overlap <= 1, "pairs.min_overlap", "in [0, 1]")
+    need(config.pairs.top_k >= 1, "pairs.top_k", "at least 1")
+    mk = config.features.max_keypoints
+    need(mk is None or mk >= 1, "features.max_keypoints", "at least 1 (or null)")
+    need(config.features.resize_max >= 64, "features.resize_max", "at least 64")
+    need(config.matcher.batch_size >= 1, "matcher.batch_size", "at least 1")
+    need(0 <= config.matcher.filter_threshold < 1, "matcher.filter_threshold", "in [0, 1)")
+    ratio = config.matcher.ratio_test
+    need(ratio is None or 0 < ratio <= 1, "matcher.ratio_test", "in (0, 1] (or null)")
+    need(config.verification.max_error > 0, "verification.max_error", "positive")
+    need(config.pairs.mode != "file" or bool(config.pairs.file), "pairs.file", "set for mode file")
+    return config
+
+
+def _get(config: Config, dotted: str):
+    obj = config
+    for part in dotted.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
 def merge(config: Config, data: dict, source: str = "config") -> Config:
     """A copy of ``config`` with the nested values of ``data`` applied (checked)."""
     out = Config(
@@ -143,7 +184,7 @@ def merge(config: Config, data: dict, source: str = "config") -> Config:
         }
     )
     _merge(out, data, "", source)
-    return out
+    return validate(out, source)
 
 
 def load_config(path: Path | str | None = None, overrides: dict | None = None) -> Config:

@@ -63,3 +63,20 @@ def test_shipped_presets_load():
     assert presets["default"].to_dict() == Config().to_dict()  # the file spells out the defaults
     assert presets["fast"].matcher.type == "nn" and presets["fast"].features.type == "sift"
     assert presets["pairwise-lightglue"].matcher.type == "lightglue"
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"grouping": {"theta_min": 0.8, "theta_max": 0.2}}, "theta_min must be below"),
+        ({"grouping": {"theta_min": float("nan")}}, "grouping.theta_min must be a finite number"),
+        ({"grouping": {"max_size": 0}}, "grouping.max_size must be at least 1, got 0"),
+        ({"features": {"max_keypoints": -5}}, "features.max_keypoints must be at least 1"),
+        ({"pairs": {"min_overlap": 1.5}}, "pairs.min_overlap must be in [0, 1]"),
+        ({"pairs": {"mode": "file"}}, "pairs.file must be set for mode file"),
+        ({"verification": {"max_error": 0}}, "verification.max_error must be positive"),
+    ],
+)
+def test_out_of_range_values(overrides, message):
+    with pytest.raises(GroupmatchError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        load_config(None, overrides)
