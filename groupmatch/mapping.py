@@ -23,6 +23,9 @@ def mapper_options(
     opts.random_seed = seed
     opts.num_threads = num_threads
     opts.min_model_size = max(2, min(10, num_images // 2))
+    if num_images <= 2:
+        # every track of two images is a two-view track, which COLMAP ignores by default
+        opts.triangulation.ignore_two_view_tracks = False
     if fix_intrinsics:
         opts.ba_refine_focal_length = False
         opts.ba_refine_principal_point = False

@@ -307,6 +307,11 @@ def _run_stages(
             device=config.device,
             progress=progress,
         )
+    if len(names) < 2:
+        raise GroupmatchError(
+            f"{image_dir} has {len(names)} readable image(s): a reconstruction needs at least "
+            "two images that overlap"
+        )
     _sync_image_list(out_dir, image_dir, names)
 
     with timed(timings, "overlap"):
@@ -411,4 +416,18 @@ def _run_stages(
     from .report import write_report
 
     write_report(out_dir, image_dir)
+    if not models:
+        raise GroupmatchError(
+            f"no model could be built from the {len(names)} images of {image_dir}: too few "
+            "verified pairs; check that the photos overlap (see OUT/report.html)",
+            exit_code=1,
+        )
+    if len(models) > 1:
+        logger.warning(
+            "the images form %d separate models (%s images): written to %s/sparse/0..%d",
+            len(models),
+            ", ".join(str(m.num_reg_images()) for m in models),
+            out_dir,
+            len(models) - 1,
+        )
     return summary
