@@ -313,6 +313,26 @@ def group(
     click.echo(f"{summarize_groups(groups)}; written to {path}")
 
 
+@main.command()
+@click.option(
+    "--config",
+    "config_path",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Training configuration, e.g. configs/train_comatcher.yaml.",
+)
+@click.option("--restart", is_flag=True, help="Ignore an existing checkpoint and start over.")
+@click.option("--steps", type=int, help="Stop after this many steps in total (resumable).")
+@click.option("--quiet", is_flag=True)
+@friendly_errors
+def train(config_path, restart, steps, quiet):
+    """Train CoMatcher's multi-view modules (resumes from its last checkpoint)."""
+    from groupmatch.training.train import train as run
+
+    path = run(config_path, resume=not restart, stop_after=steps, progress=not quiet)
+    click.echo(f"weights: {path}")
+
+
 from .tools import export, report, viz  # noqa: E402  (commands defined in their own module)
 
 main.add_command(export)

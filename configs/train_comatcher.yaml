@@ -7,7 +7,7 @@ data:
   presets: [occluded, repetitive]
   textures: /work/shared/datasets/textures
   val_texture_split: 240           # bsds500 photos [0, 240) train; the rest + misc validation
-  train_scenes: 8
+  train_scenes: 4
   train_seed: 1000
   val_scenes: 6
   val_seed: 900000
@@ -24,18 +24,21 @@ model:
   train_trunk: false               # LightGlue trunk frozen (its match heads included)
   train_confidence: false          # LightGlue's token-confidence heads (not in the shipped file)
 optim:
-  lr: 1.0e-4
+  lr: 3.0e-4
+  gate_lr_scale: 10.0               # zero-initialised residual gates learn 10x faster
+  min_lr_factor: 0.1
   weight_decay: 0.0
   grad_clip: 1.0
-  steps: 600
-  warmup: 20
+  steps: 200
+  warmup: 10
   alpha: 1.0                       # weight of the confidence BCE
   deep_supervision: true           # assignment NLL at every layer through the shared heads
 train:
   out_dir: out/training/run
   seed: 0
-  num_threads: 2
-  checkpoint_every: 50
-  val_every: 200
-  val_groups: 48                   # validation groups used during training (all at the end)
+  num_threads: 1
+  checkpoint_every: 25
+  val_every: 100
+  val_groups: 12                   # validation groups used during training
+  log_every: 5
   log: log.jsonl

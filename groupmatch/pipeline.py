@@ -252,10 +252,10 @@ def stage_grouping(out_dir: Path, names: list[str], config: Config) -> list[list
 
 def make_comatcher(config: Config):
     from .models.comatcher import load_comatcher
-    from .models.weights import select_device
+    from .models.weights import select_device, shipped_weight_path
 
     return load_comatcher(
-        mv_weights=config.matcher.weights,
+        mv_weights=config.matcher.weights or shipped_weight_path("comatcher_disk.pt"),
         device=select_device(config.device),
         filter_threshold=config.matcher.filter_threshold,
     )

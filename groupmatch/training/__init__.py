@@ -1,0 +1,1 @@
+"""Training of CoMatcher's multi-view modules on synthetic groups."""

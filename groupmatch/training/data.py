@@ -1,0 +1,303 @@
+"""Training data: multi-view groups on synthetic scenes with labels from depth and poses.
+
+Each scene (``groupmatch.synthetic.synthesize``) gets, once, its DISK features
+(``features.h5``) and a label cache ``groups.pt`` (loadable with ``weights_only=True``)::
+
+    names        image names, in camera order
+    K            (3, 3) float64 intrinsics; R (N, 3, 3), t (N, 3) cam_from_world poses
+    features     per image: keypoints (N_i, 2) COLMAP pixels, descriptors (N_i, D),
+                 image_size (2,)
+    groups       per group: target (int), sources (list of int),
+                 labels0 per source (N_s,) long: target keypoint, -1 unmatched, -2 ignored
+                 labels1 per source (N_t,) long: source keypoint, -1 unmatched, -2 ignored
+                 track_ids per source (N_s,) long: intra-group track of each keypoint or -1
+
+Labels are :func:`groupmatch.synthetic.geometry.true_matches` (mutual nearest reprojection
+< 3 px is a match, > 5 px or occluded is unmatched, the rest ignored). Intra-group tracks come
+from the true matches among the sources (exact and cheap, unlike LightGlue's tracks at inference).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..features import extract
+from ..io import read_features
+from ..models.comatcher import group_inputs
+from ..synthetic import synthesize
+from ..synthetic.geometry import load_ground_truth, true_matches
+from ..synthetic.textures import list_photos
+from ..tracks import build_tracks
+
+CACHE = "groups.pt"
+
+
+def texture_splits(textures: Path, out: Path, split: int) -> dict[str, Path]:
+    """Folders of links to disjoint texture photos: ``train`` (bsds500 photos [0, split)) and
+    ``val`` (the remaining bsds500 photos and misc)."""
+    bsds = list_photos(Path(textures) / "bsds500")
+    misc = list_photos(Path(textures) / "misc") if (Path(textures) / "misc").is_dir() else []
+    folders = {"train": bsds[:split], "val": bsds[split:] + misc}
+    out_dirs = {}
+    for split_name, photos in folders.items():
+        folder = Path(out) / f"textures_{split_name}"
+        folder.mkdir(parents=True, exist_ok=True)
+        for p in photos:
+            link = folder / f"{p.parent.name}_{p.name}"
+            if not link.exists():
+                link.symlink_to(p.resolve())
+        out_dirs[split_name] = folder
+    return out_dirs
+
+
+def scene_specs(conf: dict, split: str) -> list[dict]:
+    """The scenes of a split: name, seed and preset (presets alternate)."""
+    n, seed0 = conf[f"{split}_scenes"], conf[f"{split}_seed"]
+    presets = conf["presets"]
+    return [
+        {"name": f"{split}_{k:03d}", "seed": seed0 + k, "preset": presets[k % len(presets)]}
+        for k in range(n)
+    ]
+
+
+def label_vectors(
+    matches: np.ndarray, unmatched0: np.ndarray, unmatched1: np.ndarray, n0: int, n1: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-keypoint labels (n0,), (n1,) int64: the matched index in the other image, -1 for
+    unmatched, -2 for ignored."""
+    lab0, lab1 = np.full(n0, -2, np.int64), np.full(n1, -2, np.int64)
+    lab0[unmatched0], lab1[unmatched1] = -1, -1
+    lab0[matches[:, 0]], lab1[matches[:, 1]] = matches[:, 1], matches[:, 0]
+    return lab0, lab1
+
+
+def pick_groups(
+    overlap: np.ndarray,
+    rng: np.random.Generator,
+    num_sources: tuple[int, int],
+    bounds: tuple[float, float],
+    per_target: int = 1,
+) -> list[tuple[int, list[int]]]:
+    """Groups (target, sources): sources whose mutual overlap with the target
+    (min of O[t, s] and O[s, t]) lies in ``bounds``, M drawn from ``num_sources`` (inclusive)."""
+    n = len(overlap)
+    mutual = np.minimum(overlap, overlap.T)
+    groups = []
+    for t in range(n):
+        cand = [s for s in range(n) if s != t and bounds[0] <= mutual[t, s] <= bounds[1]]
+        for _ in range(per_target):
+            m = int(rng.integers(num_sources[0], num_sources[1] + 1))
+            if len(cand) < m:
+                break
+            groups.append((t, sorted(int(s) for s in rng.choice(cand, m, replace=False))))
+    return groups
+
+
+def _pair_labels(gt, names, depths, feats, i, j):
+    a, b = gt[names[i]], gt[names[j]]
+    return true_matches(
+        feats[i]["keypoints"],
+        feats[j]["keypoints"],
+        depths[i],
+        a["K"],
+        a["R"],
+        a["t"],
+        b["K"],
+        b["R"],
+        b["t"],
+        depths[j],
+    )
+
+
+def build_scene(scene_dir: Path, spec: dict, conf: dict, textures: Path) -> Path:
+    """Render a scene, extract its features and write its label cache (each step skipped when
+    already done, so an interrupted build resumes). Returns the cache path."""
+    scene_dir = Path(scene_dir)
+    cache = scene_dir / CACHE
+    if cache.is_file():
+        return cache
+    n_img = conf["images_per_scene"]
+    if not (scene_dir / "gt" / "overlap.npy").is_file():
+        synthesize(scene_dir, n_img, spec["seed"], spec["preset"], textures, tuple(conf["size"]))
+    fconf = dict(conf["features"])
+    names = sorted(p.name for p in (scene_dir / "images").glob("*.png"))
+    extract(scene_dir / "images", scene_dir / "features.h5", fconf, names, progress=False)
+    feats = [read_features(scene_dir / "features.h5", n) for n in names]
+    gt = load_ground_truth(scene_dir)
+    depths = [gt[n]["depth"]() for n in names]
+    overlap = np.load(scene_dir / "gt" / "overlap.npy")
+    rng = np.random.default_rng(spec["seed"])
+    groups = pick_groups(
+        overlap, rng, tuple(conf["num_sources"]), tuple(conf["overlap"]), conf["groups_per_target"]
+    )
+    pair_cache: dict[tuple[int, int], tuple] = {}
+
+    def labels(i, j):
+        if (i, j) not in pair_cache:
+            pair_cache[(i, j)] = _pair_labels(gt, names, depths, feats, i, j)
+        return pair_cache[(i, j)]
+
+    out_groups = []
+    for t, sources in groups:
+        lab0s, lab1s = [], []
+        for s in sources:
+            mt, u0, u1 = labels(s, t)
+            l0, l1 = label_vectors(
+                mt, u0, u1, len(feats[s]["keypoints"]), len(feats[t]["keypoints"])
+            )
+            lab0s.append(torch.from_numpy(l0))
+            lab1s.append(torch.from_numpy(l1))
+        src_matches = {}
+        for a in range(len(sources)):
+            for b in range(a + 1, len(sources)):
+                src_matches[(a, b)] = labels(sources[a], sources[b])[0]
+        track_ids = build_tracks([len(feats[s]["keypoints"]) for s in sources], src_matches)
+        out_groups.append(
+            {
+                "target": t,
+                "sources": list(sources),
+                "labels0": lab0s,
+                "labels1": lab1s,
+                "track_ids": [torch.from_numpy(x) for x in track_ids],
+            }
+        )
+    data = {
+        "names": names,
+        "K": torch.from_numpy(gt[names[0]]["K"]),
+        "R": torch.from_numpy(np.stack([gt[n]["R"] for n in names])),
+        "t": torch.from_numpy(np.stack([gt[n]["t"] for n in names])),
+        "features": [
+            {
+                "keypoints": torch.from_numpy(f["keypoints"]),
+                "descriptors": torch.from_numpy(f["descriptors"]),
+                "image_size": torch.from_numpy(np.asarray(f["image_size"])),
+                "scores": torch.from_numpy(f["scores"]),
+            }
+            for f in feats
+        ],
+        "groups": out_groups,
+    }
+    tmp = cache.with_suffix(".tmp")
+    torch.save(data, tmp)
+    os.replace(tmp, cache)
+    return cache
+
+
+def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
+    """Build (or reuse) every scene of ``split`` ("train" or "val"); returns the cache paths.
+    Photo textures from disjoint photo sets per split, procedural ones if ``textures`` is null."""
+    root = Path(conf["root"])
+    tex = None  # procedural textures
+    if conf["textures"]:
+        tex = texture_splits(Path(conf["textures"]), root, conf["val_texture_split"])[split]
+    specs = scene_specs(conf, split)
+    out = []
+    for k, spec in enumerate(specs):
+        out.append(build_scene(root / spec["name"], spec, conf, tex))
+        if progress:
+            print(f"[{split}] {k + 1}/{len(specs)} {spec['name']} done", flush=True)
+    return out
+
+
+def load_scene(path: Path) -> dict:
+    """A label cache written by :func:`build_scene`."""
+    scene = torch.load(path, weights_only=True)
+    if "scores" not in scene["features"][0]:  # caches from before scores were stored
+        for name, f in zip(scene["names"], scene["features"], strict=True):
+            f["scores"] = torch.from_numpy(
+                read_features(Path(path).parent / "features.h5", name)["scores"]
+            )
+    return scene
+
+
+def _numpy_feats(f: dict, keep: np.ndarray | None) -> dict[str, np.ndarray]:
+    out = {k: v.numpy() for k, v in f.items() if k != "scores"}
+    if keep is not None:
+        out["keypoints"], out["descriptors"] = out["keypoints"][keep], out["descriptors"][keep]
+    return out
+
+
+def top_keypoints(scores: torch.Tensor, max_keypoints: int | None) -> np.ndarray | None:
+    """Indices (in order) of the ``max_keypoints`` highest-scoring keypoints, None for all."""
+    if max_keypoints is None or len(scores) <= max_keypoints:
+        return None
+    return np.sort(np.argsort(-scores.numpy(), kind="stable")[:max_keypoints])
+
+
+def _remap(labels: np.ndarray, keep: np.ndarray | None, keep_other: np.ndarray | None, n_other):
+    """Labels of the kept points into the kept points of the other image; a match whose
+    partner was dropped becomes ignored (-2): the point is visible, just not detected."""
+    lab = labels if keep is None else labels[keep]
+    if keep_other is None:
+        return lab
+    inv = np.full(n_other, -1, np.int64)
+    inv[keep_other] = np.arange(len(keep_other))
+    mapped = np.where(lab >= 0, inv[lab.clip(min=0)], lab)
+    return np.where((lab >= 0) & (mapped < 0), -2, mapped)
+
+
+def group_batch(
+    scene: dict, group: dict, max_keypoints: int | None = None
+) -> dict[str, torch.Tensor]:
+    """CoMatcher inputs of one group plus its labels, padded like the inputs:
+    ``labels0`` (M, N) long (-2 on padding), ``labels1`` (M, T) long. With ``max_keypoints``
+    each image keeps only its highest-scoring keypoints (labels and tracks follow)."""
+    feats = scene["features"]
+    t_idx = group["target"]
+    keep_t = top_keypoints(feats[t_idx]["scores"], max_keypoints)
+    keep_s = [top_keypoints(feats[s]["scores"], max_keypoints) for s in group["sources"]]
+    n_t = len(feats[t_idx]["keypoints"])
+    target = _numpy_feats(feats[t_idx], keep_t)
+    sources = [_numpy_feats(feats[s], k) for s, k in zip(group["sources"], keep_s, strict=True)]
+    tracks = [
+        t.numpy() if k is None else t.numpy()[k]
+        for t, k in zip(group["track_ids"], keep_s, strict=True)
+    ]
+    data = group_inputs(target, sources, tracks)
+    m, n = data["keypoints_s"].shape[:2]
+    labels0 = torch.full((m, n), -2, dtype=torch.long)
+    labels1 = []
+    for k, s in enumerate(group["sources"]):
+        lab0 = _remap(group["labels0"][k].numpy(), keep_s[k], keep_t, n_t)
+        labels0[k, : len(lab0)] = torch.from_numpy(lab0)
+        n_s = len(feats[s]["keypoints"])
+        labels1.append(
+            torch.from_numpy(_remap(group["labels1"][k].numpy(), keep_t, keep_s[k], n_s))
+        )
+    data["labels0"] = labels0
+    data["labels1"] = torch.stack(labels1)
+    return data
+
+
+def data_stats(scenes: list[dict]) -> dict:
+    """Counts for the model card: scenes, images, groups, mean keypoints and labels per pair."""
+    groups = [g for s in scenes for g in s["groups"]]
+    pos = [int((lab >= 0).sum()) for g in groups for lab in g["labels0"]]
+    neg = [int((lab == -1).sum()) for g in groups for lab in g["labels0"]]
+    tracked = [float((t >= 0).float().mean()) for g in groups for t in g["track_ids"]]
+    kpts = [len(f["keypoints"]) for s in scenes for f in s["features"]]
+    return {
+        "scenes": len(scenes),
+        "images": len(kpts),
+        "groups": len(groups),
+        "pairs": len(pos),
+        "mean_keypoints": float(np.mean(kpts)) if kpts else 0.0,
+        "mean_true_matches": float(np.mean(pos)) if pos else 0.0,
+        "mean_unmatched": float(np.mean(neg)) if neg else 0.0,
+        "mean_tracked_fraction": float(np.mean(tracked)) if tracked else 0.0,
+    }
+
+
+if __name__ == "__main__":  # python -m groupmatch.training.data CONFIG [train|val ...]
+    import sys
+
+    import yaml
+
+    torch.set_num_threads(int(os.environ.get("GM_THREADS", "1")))
+    cfg = yaml.safe_load(Path(sys.argv[1]).read_text())
+    for name in sys.argv[2:] or ["val", "train"]:
+        build_split(cfg["data"], name)

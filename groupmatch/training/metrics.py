@@ -1,0 +1,124 @@
+"""Validation metrics on labelled groups: match precision / recall and relative-pose AUC."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pycolmap
+import torch
+
+from ..evaluate import pose_auc, rotation_angle_deg, vector_angle_deg
+from .data import group_batch, top_keypoints
+
+AUC_THRESHOLDS = (5, 10, 20)
+
+
+def match_counts(matches0: np.ndarray, labels0: np.ndarray) -> tuple[int, int, int]:
+    """(correct, predicted with a label, true matches) of one pair: matches0 (N,) index or -1,
+    labels0 (N,) target index, -1 unmatched, -2 ignored. Predictions of ignored points do not
+    count."""
+    pred = matches0 >= 0
+    labelled = pred & (labels0 != -2)
+    correct = pred & (matches0 == labels0)
+    return int(correct.sum()), int(labelled.sum()), int((labels0 >= 0).sum())
+
+
+def _kept(x: np.ndarray, keep: np.ndarray | None) -> np.ndarray:
+    return x if keep is None else x[keep]
+
+
+def _camera(K: np.ndarray, size: np.ndarray) -> pycolmap.Camera:
+    return pycolmap.Camera(
+        model="PINHOLE",
+        width=int(size[0]),
+        height=int(size[1]),
+        params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+    )
+
+
+def relative_pose_error(
+    x0: np.ndarray,
+    x1: np.ndarray,
+    K: np.ndarray,
+    size: np.ndarray,
+    R0: np.ndarray,
+    t0: np.ndarray,
+    R1: np.ndarray,
+    t1: np.ndarray,
+    max_error: float = 1.0,
+    seed: int = 0,
+) -> float:
+    """max(rotation, translation-direction) error (degrees) of the essential-matrix pose from
+    matched COLMAP pixels x0, x1 (K, 2) with the true intrinsics (seeded LO-RANSAC); inf when
+    fewer than 5 matches or no estimate."""
+    if len(x0) < 5:
+        return float("inf")
+    opts = pycolmap.RANSACOptions()
+    opts.random_seed, opts.max_error = seed, max_error
+    cam = _camera(K, size)
+    est = pycolmap.estimate_essential_matrix(
+        x0.astype(np.float64), x1.astype(np.float64), cam, cam, opts
+    )
+    if est is None:
+        return float("inf")
+    R_gt = R1 @ R0.T
+    t_gt = t1 - R_gt @ t0
+    pose = est["cam2_from_cam1"]
+    err_r = rotation_angle_deg(pose.rotation.matrix().T @ R_gt)
+    err_t = vector_angle_deg(np.asarray(pose.translation), t_gt)
+    return float(max(err_r, np.nan_to_num(err_t, nan=180.0)))
+
+
+def evaluate_groups(
+    predict: Callable[[dict[str, torch.Tensor]], torch.Tensor],
+    scenes: list[dict],
+    max_groups: int | None = None,
+    max_keypoints: int | None = None,
+    spread: bool = False,
+) -> dict[str, float]:
+    """Metrics of ``predict`` (group inputs -> matches0 (M, N)) over the groups of ``scenes``
+    (every scene's groups in turn, the first ``max_groups`` of that order), each image with its
+    ``max_keypoints`` best keypoints. spread: take ``max_groups`` evenly spaced groups instead."""
+    correct = predicted = positives = total = 0
+    errors = []
+    items = [(s, g) for s in scenes for g in s["groups"]]
+    if spread and max_groups and len(items) > max_groups:
+        items = [items[int(k)] for k in np.linspace(0, len(items) - 1, max_groups).round()]
+    for scene, group in items[:max_groups]:
+        data = group_batch(scene, group, max_keypoints)
+        keep_t = top_keypoints(scene["features"][group["target"]]["scores"], max_keypoints)
+        with torch.no_grad():
+            m0 = predict(data).cpu().numpy()
+        K = scene["K"].numpy()
+        t_idx = group["target"]
+        kt = _kept(scene["features"][t_idx]["keypoints"].numpy(), keep_t)
+        size = scene["features"][t_idx]["image_size"].numpy()
+        for k, s_idx in enumerate(group["sources"]):
+            lab = data["labels0"][k].numpy()
+            mk = m0[k]
+            c, p, n = match_counts(mk, lab)
+            correct, predicted, positives = correct + c, predicted + p, positives + n
+            total += int((mk >= 0).sum())
+            keep_s = top_keypoints(scene["features"][s_idx]["scores"], max_keypoints)
+            ks = _kept(scene["features"][s_idx]["keypoints"].numpy(), keep_s)
+            sel = np.flatnonzero(mk >= 0)
+            errors.append(
+                relative_pose_error(
+                    ks[sel],
+                    kt[mk[sel]],
+                    K,
+                    size,
+                    scene["R"][s_idx].numpy(),
+                    scene["t"][s_idx].numpy(),
+                    scene["R"][t_idx].numpy(),
+                    scene["t"][t_idx].numpy(),
+                )
+            )
+    aucs = pose_auc(np.array(errors), AUC_THRESHOLDS)
+    out = {f"auc@{t}": a for t, a in zip(AUC_THRESHOLDS, aucs, strict=True)}
+    out["precision"] = 100.0 * correct / max(predicted, 1)
+    out["recall"] = 100.0 * correct / max(positives, 1)
+    out["matches_per_pair"] = total / max(len(errors), 1)
+    out["pairs"] = len(errors)
+    return out

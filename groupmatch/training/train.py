@@ -1,0 +1,298 @@
+"""Training loop of CoMatcher's multi-view modules: seeded, checkpointed, resumable.
+
+``train(config_path)`` builds (or reuses) the synthetic training and validation groups, trains
+Source Cross and Target Cross with the LightGlue trunk frozen (``model.train_trunk`` unfreezes
+it), validates periodically, and writes into ``train.out_dir``::
+
+    checkpoint.pt     trainable parameters, optimizer, step, RNG states (weights_only loadable)
+    log.jsonl         one line per logged step: loss terms and learning rate; ``val`` lines
+                      with AUC@5/10/20, precision and recall
+    comatcher_mv.pt   the multi-view modules in fp16 (``CoMatcher.multiview_state_dict``)
+
+A run stopped at any point resumes from its last checkpoint and ends with the same weights as an
+uninterrupted run (on CPU).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from tqdm import tqdm
+
+from ..errors import GroupmatchError
+from .data import build_split, group_batch, load_scene
+from .losses import comatcher_loss
+from .metrics import evaluate_groups
+from .model import build_model, forward_with_layers, set_trainable, trainable_state_dict
+
+CHECKPOINT = "checkpoint.pt"
+EXPORT = "comatcher_mv.pt"
+
+default_config = {
+    "data": {
+        "root": "out/training/data",
+        "size": [320, 240],
+        "images_per_scene": 16,
+        "presets": ["occluded", "repetitive"],
+        "textures": "/work/shared/datasets/textures",
+        "val_texture_split": 240,
+        "train_scenes": 16,
+        "train_seed": 1000,
+        "val_scenes": 6,
+        "val_seed": 900000,
+        "num_sources": [3, 4],
+        "overlap": [0.15, 0.65],
+        "groups_per_target": 1,
+        "features": {"type": "disk", "max_keypoints": 512, "resize_max": None},
+        "max_keypoints": 256,  # per image in training and validation (best DISK scores)
+        "tracks": "true_matches",
+    },
+    "model": {
+        "multiview": True,
+        "geometric": True,
+        "correlation": True,
+        "train_trunk": False,
+        "train_confidence": False,
+    },
+    "optim": {
+        "lr": 3.0e-4,
+        "gate_lr_scale": 10.0,
+        "weight_decay": 0.0,
+        "grad_clip": 1.0,
+        "steps": 600,
+        "warmup": 20,
+        "min_lr_factor": 0.1,
+        "alpha": 1.0,
+        "deep_supervision": True,
+    },
+    "train": {
+        "out_dir": "out/training/run",
+        "seed": 0,
+        "num_threads": None,
+        "checkpoint_every": 50,
+        "val_every": 200,
+        "val_groups": 24,
+        "log_every": 10,
+        "log": "log.jsonl",
+    },
+}
+
+
+def _merge(base: dict, new: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in (new or {}).items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_config(path: Path | str, overrides: dict | None = None) -> dict:
+    """``default_config`` updated with the YAML file and then ``overrides`` (nested dicts)."""
+    path = Path(path)
+    if not path.is_file():
+        raise GroupmatchError(f"Training config {path} does not exist.")
+    user = yaml.safe_load(path.read_text()) or {}
+    unknown = set(user) - set(default_config)
+    if unknown:
+        raise GroupmatchError(
+            f"Unknown sections in {path}: {', '.join(sorted(unknown))} "
+            f"(expected {', '.join(default_config)})."
+        )
+    return _merge(_merge(default_config, user), overrides or {})
+
+
+def lr_factor(step: int, steps: int, warmup: int, min_factor: float) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to ``min_factor``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(steps - warmup, 1)
+    return min_factor + (1 - min_factor) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def make_optimizer(model: torch.nn.Module, conf: dict) -> torch.optim.Optimizer:
+    """Adam(W) over the trainable parameters; residual gates get ``gate_lr_scale`` times the
+    rate (they start at 0 and the rest of a block only learns once its gate opens)."""
+    gates, rest = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (gates if name.endswith(".gate") else rest).append(p)
+    groups = [
+        {"params": rest, "lr": conf["lr"], "base_lr": conf["lr"]},
+        {"params": gates, "lr": conf["lr"], "base_lr": conf["lr"] * conf["gate_lr_scale"]},
+    ]
+    return torch.optim.AdamW(groups, weight_decay=conf["weight_decay"])
+
+
+def save_checkpoint(path: Path, model, optimizer, step: int, rng, conf: dict) -> None:
+    """Atomically write the training state (tensors and plain containers only)."""
+    state = {
+        "step": step,
+        "model": trainable_state_dict(model),
+        "optimizer": optimizer.state_dict(),
+        "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
+        "config": conf,
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, model, optimizer, rng) -> int:
+    """Restore a :func:`save_checkpoint` file; returns its step."""
+    state = torch.load(path, weights_only=True)
+    own = trainable_state_dict(model)
+    if set(state["model"]) != set(own):
+        raise GroupmatchError(
+            f"Checkpoint {path} holds other parameters than this configuration trains: "
+            "use another train.out_dir or resume=False."
+        )
+    model.load_state_dict(state["model"], strict=False)
+    optimizer.load_state_dict(state["optimizer"])
+    rng.bit_generator.state = state["rng"]["numpy"]
+    torch.set_rng_state(state["rng"]["torch"])
+    return int(state["step"])
+
+
+def export_weights(model, path: Path) -> Path:
+    """The multi-view modules in fp16 (loadable by ``CoMatcher(mv_weights=path)``)."""
+    state = {k: v.detach().half().clone() for k, v in model.multiview_state_dict().items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def validate(
+    model, scenes: list[dict], max_groups: int | None = None, max_keypoints: int | None = None
+) -> dict[str, float]:
+    """AUC@5/10/20 of relative pose, precision and recall of ``model`` on validation groups."""
+    was_training = model.training
+    model.eval()
+    try:
+        return evaluate_groups(lambda d: model(d)["matches0"], scenes, max_groups, max_keypoints)
+    finally:
+        model.train(was_training)
+
+
+def _log(path: Path, record: dict) -> None:
+    with path.open("a") as fd:
+        fd.write(json.dumps(record) + "\n")
+
+
+def train(
+    config_path: Path | str,
+    resume: bool = True,
+    overrides: dict | None = None,
+    stop_after: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Train the multi-view modules as configured; returns the exported weights' path.
+
+    resume: continue from ``out_dir/checkpoint.pt`` if there is one (else start over, removing
+    the old log). stop_after: end this call after that many steps in total (the checkpoint is
+    written), as an interruption would; a later call resumes.
+    """
+    conf = load_config(config_path, overrides)
+    tconf = conf["train"]
+    Path(tconf["out_dir"]).mkdir(parents=True, exist_ok=True)
+    threads = torch.get_num_threads()
+    if tconf["num_threads"]:
+        torch.set_num_threads(int(tconf["num_threads"]))
+    try:
+        return _train(conf, resume, stop_after, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> Path:
+    tconf, oconf, mconf = conf["train"], conf["optim"], conf["model"]
+    out_dir = Path(tconf["out_dir"])
+    ckpt_path, log_path = out_dir / CHECKPOINT, out_dir / tconf["log"]
+
+    train_scenes = [load_scene(p) for p in build_split(conf["data"], "train", progress)]
+    val_scenes = []
+    if tconf["val_every"]:
+        val_scenes = [load_scene(p) for p in build_split(conf["data"], "val", progress)]
+    items = [(s, g) for s in train_scenes for g in s["groups"]]
+    if not items:
+        raise GroupmatchError("No training groups: check data.overlap and data.num_sources.")
+
+    torch.manual_seed(tconf["seed"])
+    rng = np.random.default_rng(tconf["seed"])
+    model = build_model(mconf)
+    set_trainable(model, mconf["train_trunk"], mconf["train_confidence"])
+    model.train()
+    optimizer = make_optimizer(model, oconf)
+
+    step = 0
+    if resume and ckpt_path.is_file():
+        step = load_checkpoint(ckpt_path, model, optimizer, rng)
+    elif log_path.exists():
+        log_path.unlink()
+    steps = int(oconf["steps"])
+    end = steps if stop_after is None else min(steps, int(stop_after))
+    params = [p for p in model.parameters() if p.requires_grad]
+    bar = tqdm(total=steps, initial=step, desc="train", unit="step", disable=not progress)
+    window: list[dict] = []
+    t0 = time.time()
+    while step < end:
+        scene, group = items[int(rng.integers(len(items)))]
+        data = group_batch(scene, group, conf["data"]["max_keypoints"])
+        factor = lr_factor(step, steps, oconf["warmup"], oconf["min_lr_factor"])
+        for g in optimizer.param_groups:
+            g["lr"] = g["base_lr"] * factor
+        pred, layer_scores = forward_with_layers(model, data)
+        losses = comatcher_loss(
+            pred,
+            layer_scores,
+            data,
+            oconf["alpha"],
+            oconf["deep_supervision"],
+            model.conf["filter_threshold"],
+        )
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        if oconf["grad_clip"]:
+            torch.nn.utils.clip_grad_norm_(params, oconf["grad_clip"])
+        optimizer.step()
+        step += 1
+        window.append({k: float(losses[k].detach()) for k in ("total", "nll", "conf")})
+        bar.update()
+        bar.set_postfix(loss=f"{window[-1]['total']:.3f}")
+        if step % tconf["log_every"] == 0 or step == end:
+            rec = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+            gate = float(np.mean([b.gate.abs().mean().item() for b in model.source_cross]))
+            _log(
+                log_path,
+                {
+                    "step": step,
+                    **rec,
+                    "lr": oconf["lr"] * factor,
+                    "gate": gate,
+                    "seconds": time.time() - t0,
+                },
+            )
+            window = []
+        if step % tconf["checkpoint_every"] == 0 or step == end:
+            save_checkpoint(ckpt_path, model, optimizer, step, rng, conf)
+        if tconf["val_every"] and (step % tconf["val_every"] == 0 or step == steps):
+            metrics = validate(
+                model, val_scenes, tconf["val_groups"], conf["data"]["max_keypoints"]
+            )
+            _log(log_path, {"step": step, "val": metrics, "seconds": time.time() - t0})
+    bar.close()
+    return export_weights(model, out_dir / EXPORT)
+
+
+__all__ = ["default_config", "export_weights", "load_config", "lr_factor", "train", "validate"]

@@ -1,0 +1,141 @@
+"""Training of CoMatcher's multi-view modules: loss values, labels, resumable training."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from groupmatch.synthetic import synthesize
+from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints, true_matches
+from groupmatch.training.data import _remap, label_vectors
+from groupmatch.training.losses import assignment_nll, confidence_bce, confidence_targets
+from groupmatch.training.train import CHECKPOINT, lr_factor, train
+
+
+def test_assignment_nll_exact_value():
+    # One pair, 3 source and 2 target points; entries are log-probabilities.
+    p = torch.tensor(
+        [
+            [0.7, 0.1, 0.2],
+            [0.2, 0.5, 0.3],
+            [0.1, 0.1, 0.8],
+            [0.3, 0.6, 0.0],
+        ]
+    )
+    log = p.clamp(min=1e-30).log()[None]
+    labels0 = torch.tensor([[0, 1, -1]])
+    labels1 = torch.tensor([[0, -1]])  # target 0 matched (to source 0), target 1 unmatched
+    expected = -(math.log(0.7) + math.log(0.5)) / 2 + 0.5 * (-math.log(0.8) - math.log(0.6))
+    assert assignment_nll(log, labels0, labels1).item() == pytest.approx(expected, rel=1e-6)
+    # Without unmatched labels the negative terms vanish; ignored sources add nothing.
+    none = assignment_nll(log, torch.tensor([[0, -2, -2]]), torch.tensor([[-2, -2]]))
+    assert none.item() == pytest.approx(-math.log(0.7), rel=1e-6)
+
+
+def test_confidence_targets_and_bce():
+    # Layer estimate: source 0 -> target 0 (mutual), source 1 -> target 1 (mutual).
+    layer = torch.full((1, 3, 3), -20.0)
+    layer[0, 0, 0] = layer[0, 1, 1] = math.log(0.9)
+    final_m0 = torch.tensor([[0, -1]])
+    targets = confidence_targets([layer], final_m0, 0.1)
+    assert targets.tolist() == [[[1.0, 0.0]]]
+    conf = torch.tensor([[[0.8, 0.4]]])
+    expected = -(math.log(0.8) + math.log(0.6)) / 2
+    assert confidence_bce(conf, targets).item() == pytest.approx(expected, rel=1e-6)
+    masked = confidence_bce(conf, targets, torch.tensor([[True, False]]))
+    assert masked.item() == pytest.approx(-math.log(0.8), rel=1e-6)
+
+
+def test_labels_from_true_matches_on_a_tiny_pair(tmp_path):
+    scene = synthesize(tmp_path / "s", num_images=2, seed=3, preset="easy", size=(96, 72))
+    gt = load_ground_truth(scene)
+    a, b = gt["000.png"], gt["001.png"]
+    da, db = a["depth"](), b["depth"]()
+    grid = np.stack(np.meshgrid(np.arange(20, 80, 12), np.arange(16, 60, 12)), -1).reshape(-1, 2)
+    kpts0 = grid.astype(np.float64) + 0.5
+    proj, vis = project_keypoints(kpts0, da, a["K"], a["R"], a["t"], b["K"], b["R"], b["t"], db)
+    # Keep points whose reprojection lies well inside image 1 and that are visible there.
+    inside = vis & (proj[:, 0] > 8) & (proj[:, 0] < 88) & (proj[:, 1] > 8) & (proj[:, 1] < 64)
+    kpts0, proj = kpts0[inside][:3], proj[inside][:3]
+    assert len(kpts0) == 3
+    # Target points: exact reprojection (match), 4 px off (ignored), and one far away.
+    kpts1 = np.stack([proj[0], proj[1] + [4.0, 0.0], proj[2] + [40.0, 30.0]])
+    kpts1[2] = np.clip(kpts1[2], 1, [95, 71])
+    m, u0, u1 = true_matches(kpts0, kpts1, da, a["K"], a["R"], a["t"], b["K"], b["R"], b["t"], db)
+    lab0, lab1 = label_vectors(m, u0, u1, 3, 3)
+    assert lab0[0] == 0 and lab1[0] == 0
+    assert lab0[1] == -2 and lab1[1] == -2
+    assert lab0[2] == -1
+
+
+def test_remap_drops_partners_to_ignored():
+    labels = np.array([2, -1, 0, -2, 3])
+    keep = np.array([0, 1, 2, 4])  # source keeps 4 of 5
+    keep_other = np.array([0, 3])  # target keeps its points 0 and 3
+    # 2 -> dropped partner: ignored; 0 -> new 0; 3 -> new 1.
+    assert _remap(labels, keep, keep_other, 4).tolist() == [-2, -1, 0, 1]
+    assert _remap(labels, None, None, 4).tolist() == labels.tolist()
+
+
+def test_lr_schedule():
+    assert lr_factor(0, 100, 10, 0.1) == pytest.approx(0.1)
+    assert lr_factor(10, 100, 10, 0.1) == pytest.approx(1.0)
+    assert lr_factor(100, 100, 10, 0.1) == pytest.approx(0.1)
+
+
+def _tiny_config(tmp_path, out: str) -> str:
+    conf = {
+        "data": {
+            "root": str(tmp_path / "data"),
+            "size": [128, 96],
+            "images_per_scene": 4,
+            "presets": ["easy"],
+            "textures": None,
+            "train_scenes": 1,
+            "num_sources": [2, 2],
+            "overlap": [0.05, 1.0],
+            "features": {"type": "disk", "max_keypoints": 48, "resize_max": None},
+            "max_keypoints": 32,
+        },
+        "optim": {"steps": 3, "warmup": 2, "lr": 1e-3},
+        "train": {
+            "out_dir": str(tmp_path / out),
+            "checkpoint_every": 2,
+            "val_every": 0,
+            "log_every": 1,
+            "num_threads": 1,
+        },
+    }
+    path = tmp_path / f"{out}.yaml"
+    path.write_text(yaml.safe_dump(conf))
+    return path
+
+
+def test_training_resumes_to_the_same_weights(tmp_path):
+    torch.use_deterministic_algorithms(True)
+    try:
+        straight = train(_tiny_config(tmp_path, "a"), progress=False)
+        cfg_b = _tiny_config(tmp_path, "b")
+        train(cfg_b, progress=False, stop_after=2)
+        state_mid = torch.load(tmp_path / "b" / CHECKPOINT, weights_only=True)
+        assert state_mid["step"] == 2
+        resumed = train(cfg_b, progress=False)
+    finally:
+        torch.use_deterministic_algorithms(False)
+    a = torch.load(tmp_path / "a" / CHECKPOINT, weights_only=True)
+    b = torch.load(tmp_path / "b" / CHECKPOINT, weights_only=True)
+    assert a["step"] == b["step"] == 3
+    assert set(a["model"]) == set(b["model"])
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    # Training moved the gates off zero, so the comparison is not between untouched weights.
+    assert any(a["model"][k].abs().sum() > 0 for k in a["model"] if k.endswith(".gate"))
+    wa, wb = torch.load(straight, weights_only=True), torch.load(resumed, weights_only=True)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert all(v.dtype == torch.float16 for v in wa.values())
+    steps = [r["step"] for r in map(yaml.safe_load, (tmp_path / "b" / "log.jsonl").open())]
+    assert steps == [1, 2, 3]
