@@ -135,6 +135,11 @@ def main() -> None:
     parser.add_argument("--max-keypoints", type=int, default=None, help="default: per extractor")
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench")
     parser.add_argument("--json", type=Path, help="Also write the rows as JSON here.")
+    parser.add_argument(
+        "--reuse-features",
+        action="store_true",
+        help="Start from the features of an earlier run of this script (same settings!).",
+    )
     args = parser.parse_args()
 
     rows = []
@@ -147,6 +152,9 @@ def main() -> None:
     for scene in args.scenes:
         images, gt = scene_dirs(scene, args.work)
         features_of: dict[str, Path] = {}
+        if args.reuse_features:
+            for old in sorted((args.work / "runs" / scene).glob("*_*/features.h5")):
+                features_of.setdefault(old.parent.name.split("_")[0], old)
         for method in args.methods:
             out = args.work / "runs" / scene / method.replace("+", "_")
             start = time.perf_counter()
