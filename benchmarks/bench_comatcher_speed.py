@@ -1,12 +1,18 @@
 """Milliseconds per source-target pair: one CoMatcher pass over M sources vs LightGlue pairwise.
 
 DISK features of fountain-P11 images at 1024 px (2048 points, and the best 1024 of them): target
-image 4, sources 0-3 (M = 3 uses 0-2), intra-group tracks of the sources from LightGlue. Adaptive
-depth and width off for both; repeats interleaved, medians reported. CoMatcher rows:
+image 4, sources 0-3 (M = 3 uses 0-2), intra-group tracks of the sources from the pipeline's
+LightGlue matcher. Repeats interleaved, medians reported; ``stop`` is the number of layers run
+(mean over the pairs). Columns:
 
-- ``untrained``: the default (correlation on, zero gates, so Source/Target Cross are skipped);
-- ``gated``: gates set non-zero, so Source/Target Cross run: the cost of a trained model;
-- LightGlue ``pairwise`` runs each source-target pair on its own, ``batched`` all M in one batch.
+- LightGlue pairwise, each source-target pair on its own: ``full`` (adaptivity off) and
+  ``adaptive`` (depth 0.95 and width 0.99, the defaults the pipeline matches pairs with: the
+  baseline the ratios are taken against);
+- CoMatcher ``full``: untrained, adaptive depth off (all 9 layers);
+- CoMatcher ``adaptive``: the default (adaptive depth, correlation on, zero gates, so Source and
+  Target Cross are skipped);
+- CoMatcher ``gated``: adaptive with random non-zero gates, so Source and Target Cross run: the
+  cost of a trained model.
 
     .venv/bin/python benchmarks/bench_comatcher_speed.py [--repeats 3] [--threads 1]
 """
@@ -24,7 +30,8 @@ import torch
 
 from groupmatch.connecting import connect_group
 from groupmatch.features.disk import DISK
-from groupmatch.models.comatcher import CoMatcher, group_inputs, pair_matcher
+from groupmatch.matching import LightGlueMatcher
+from groupmatch.models.comatcher import CoMatcher, group_inputs
 from groupmatch.models.lightglue import LightGlue, pad_features
 
 SCENE = Path(__file__).parents[1].parent / "shared" / "datasets" / "fountain-P11"
@@ -63,51 +70,61 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (cores are shared)")
     parser.add_argument("--points", type=int, nargs="*", default=[1024, 2048])
+    parser.add_argument("--sources", type=int, nargs="*", default=[3, 4], help="values of M")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     all_feats = extract([0, 1, 2, 3, 4], max(args.points))
     lightglue = LightGlue(NO_ADAPT).eval()
+    adaptive_lg = LightGlue().eval()
+    full = CoMatcher(depth_confidence=-1).eval()
     untrained = CoMatcher().eval()
     gated = CoMatcher().eval()
+    torch.manual_seed(0)
     with torch.no_grad():
         for block in (*gated.source_cross, *gated.target_cross):
-            block.gate.fill_(0.1)
+            block.gate.copy_(0.2 * torch.rand_like(block.gate))
+    pair_matcher = LightGlueMatcher({"batch_size": 8}, device="cpu")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {args.repeats} repeats")
-    header = (
-        "| points | M | LightGlue pairwise ms/pair | LightGlue batched ms/pair | "
-        "CoMatcher untrained ms/pair | ratio | CoMatcher gated ms/pair | ratio |"
+    print(
+        "| points | M | LightGlue full ms/pair | LightGlue adaptive ms/pair (stop) | "
+        "CoMatcher full ms/pair | ratio | CoMatcher adaptive ms/pair (stop) | ratio | "
+        "CoMatcher gated ms/pair (stop) | ratio |"
     )
-    print(header + "\n|" + "---|" * 8)
+    print("|" + "---|" * 10)
     for n in args.points:
         feats = [top(f, n) for f in all_feats]
-        for m in (3, 4):
+        for m in args.sources:
             sources, target = feats[:m], feats[4]
-            tracks, _ = connect_group(sources, pair_matcher(lightglue))
+            tracks, _ = connect_group(sources, pair_matcher)
             group = group_inputs(target, sources, tracks)
             singles = [pair_inputs([(s, target)]) for s in sources]
-            batch = pair_inputs([(s, target) for s in sources])
             runs = {
-                "pairwise": lambda singles=singles: [lightglue(d) for d in singles],
-                "batched": lambda batch=batch: lightglue(batch),
-                "untrained": lambda group=group: untrained(group),
-                "gated": lambda group=group: gated(group),
+                "lg_full": lambda singles=singles: [lightglue(d) for d in singles],
+                "lg_adaptive": lambda singles=singles: [adaptive_lg(d) for d in singles],
+                "full": lambda group=group: [full(group)],
+                "adaptive": lambda group=group: [untrained(group)],
+                "gated": lambda group=group: [gated(group)],
             }
             times = {k: [] for k in runs}
+            stops = {}
             with torch.inference_mode():
-                for fn in runs.values():  # warm-up
-                    fn()
+                for key, fn in runs.items():  # warm-up; mean layers per pair
+                    outs = fn()
+                    stops[key] = statistics.mean(
+                        float(x) for o in outs for x in o.get("stops", [o["stop"]])
+                    )
                 for _ in range(args.repeats):
                     for key, fn in runs.items():
                         start = time.perf_counter()
                         fn()
                         times[key].append(time.perf_counter() - start)
             ms = {k: 1e3 * statistics.median(v) / m for k, v in times.items()}
-            base = ms["pairwise"]
-            print(
-                f"| {n} | {m} | {base:.0f} | {ms['batched']:.0f} | {ms['untrained']:.0f} | "
-                f"{ms['untrained'] / base:.2f}x | {ms['gated']:.0f} | {ms['gated'] / base:.2f}x |",
-                flush=True,
-            )
+            base = ms["lg_adaptive"]
+            cells = [f"{ms['lg_full']:.0f}", f"{base:.0f} ({stops['lg_adaptive']:.1f})"]
+            for key in ("full", "adaptive", "gated"):
+                stop = "" if key == "full" else f" ({stops[key]:.1f})"
+                cells += [f"{ms[key]:.0f}{stop}", f"{ms[key] / base:.2f}x"]
+            print(f"| {n} | {m} | " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,25 +1,39 @@
 """Quadruplet evaluation: one target and three sources, LightGlue pairwise vs CoMatcher.
 
-Sets: synthetic scenes of the ``occluded`` and ``repetitive`` presets (24 views, 640x480;
-quadruplets of co-visible views from the true overlap ``gt/overlap.npy``) and the shared scenes
-fountain-P11 and Herz-Jesus-P8 (four consecutive images, the second one the target; DISK at
-1024 px). Per quadruplet: DISK features (1024 points), intra-group tracks among the three sources
-from ``connecting.connect_group`` with LightGlue and the true cameras, then the matches of each
-source-target pair from each method, its relative pose (seeded RANSAC on the essential matrix
-with the true intrinsics, ``colmap_db.verify_pair``) and its error max(rotation, translation
-angle) against the truth. Reported: AUC@5/10/20 of the pose error, match precision (synthetic:
-reprojection with the true depth within 3 px; real: symmetric epipolar distance within 3 px) and
-matches per pair.
+Two splits, so that CoMatcher's defaults are chosen on data the evaluation does not see:
 
-Methods: LightGlue pairwise; CoMatcher with correlation only (multiview off); CoMatcher full
-(correlation + Source/Target Cross, whose untrained zero gates make them the identity).
+- ``eval``: synthetic scenes of the ``occluded`` and ``repetitive`` presets (seed 0; 24 views,
+  640x480; quadruplets of co-visible views from the true overlap ``gt/overlap.npy``) and the shared
+  scenes fountain-P11 and Herz-Jesus-P8 (four consecutive images, the second one the target;
+  DISK at 1024 px); RANSAC seed 0.
+- ``tune``: the same presets rendered with seed 1 (other scenes) and templeRing (four consecutive
+  images); RANSAC seed 1.
 
-    .venv/bin/python benchmarks/bench_quadruplets.py [--per-set 12] [--work /tmp/quads]
+Per quadruplet: DISK features (1024 points), intra-group tracks among the three sources from
+``connecting.connect_group`` with the pipeline's LightGlue matcher and the true cameras, then the
+matches of each source-target pair from each method, its relative pose (seeded RANSAC on the
+essential matrix with the true intrinsics, ``colmap_db.verify_pair``) and its error
+max(rotation, translation angle) against the truth. Reported: AUC@5/10/20 of the pose error, match
+precision (synthetic: reprojection with the true depth within 3 px; real: symmetric epipolar
+distance within 3 px), matches per pair, layers run, and the AUC@5 difference to LightGlue at the
+same depth setting (all layers, or adaptive depth).
+
+Methods: LightGlue pairwise with all layers and with its default adaptivity (depth 0.95, width
+0.99, as the pipeline matches pairs); CoMatcher untrained (zero gates: Source/Target Cross are the
+identity, correlation on) with all layers and with its default adaptive depth. ``--comatcher``
+replaces the CoMatcher rows by the given configurations (JSON objects over the defaults), e.g.
+for a theta sweep. Features, tracks and LightGlue's matches are cached under ``--cache``
+(delete it after changing those stages).
+
+    .venv/bin/python benchmarks/bench_quadruplets.py --split eval --per-set 10 --threads 1
+    .venv/bin/python benchmarks/bench_quadruplets.py --split tune --comatcher '{}' \\
+        '{"theta": [0.3, 0.7]}' '{"confident_mates": true}'
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -33,15 +47,31 @@ from groupmatch.evaluate import pose_auc, rotation_angle_deg, vector_angle_deg
 from groupmatch.features import extract_image
 from groupmatch.features.disk import DISK
 from groupmatch.images import read_image
-from groupmatch.models.comatcher import CoMatcher, match_group, pair_matcher
+from groupmatch.matching import LightGlueMatcher
+from groupmatch.models.comatcher import CoMatcher, group_inputs
 from groupmatch.models.lightglue import LightGlue, match_pair
 from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints
 
-DATASETS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
-SYNTH = {"synth-occluded": "occluded", "synth-repetitive": "repetitive"}
-REAL = ("fountain-P11", "Herz-Jesus-P8")
+ROOT = Path(__file__).resolve().parents[1]
+DATASETS = ROOT.parent / "shared" / "datasets"
+# set name -> (synthetic preset, scene seed) or None for a shared real scene
+SPLITS = {
+    "eval": {
+        "synth-occluded": ("occluded", 0),
+        "synth-repetitive": ("repetitive", 0),
+        "fountain-P11": None,
+        "Herz-Jesus-P8": None,
+    },
+    "tune": {
+        "synth-occluded-seed1": ("occluded", 1),
+        "synth-repetitive-seed1": ("repetitive", 1),
+        "templeRing": None,
+    },
+}
+RANSAC_SEED = {"eval": 0, "tune": 1}
 NO_ADAPT = {"depth_confidence": -1, "width_confidence": -1}
+DEFAULT_VARIANTS = ['{"depth_confidence": -1}', "{}"]
 
 
 def camera(g: dict) -> pycolmap.Camera:
@@ -114,11 +144,13 @@ def correct_matches(
     return dist < px
 
 
-def scene_groups(name: str, work: Path, per_set: int) -> tuple[Path, list[list[int]], list[str]]:
-    if name in SYNTH:
+def scene_groups(
+    name: str, spec: tuple[str, int] | None, work: Path, per_set: int
+) -> tuple[Path, list[list[int]], list[str]]:
+    if spec is not None:
         out = work / name
         if not (out / "gt" / "overlap.npy").is_file():
-            synthesize(out, num_images=24, seed=0, preset=SYNTH[name])
+            synthesize(out, num_images=24, seed=spec[1], preset=spec[0])
         names = sorted(p.name for p in (out / "images").iterdir())
         quads = synth_quadruplets(np.load(out / "gt" / "overlap.npy"), per_set, 0.25)
         return out, quads, names
@@ -128,54 +160,113 @@ def scene_groups(name: str, work: Path, per_set: int) -> tuple[Path, list[list[i
     return scene, quads, names
 
 
+class Cache:
+    """npz files of one set under ``root``: features per image, tracks and LightGlue matches per
+    quadruplet."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        root.mkdir(parents=True, exist_ok=True)
+
+    def get(self, key: str, compute) -> dict[str, np.ndarray]:
+        path = self.root / f"{key}.npz"
+        if path.is_file():
+            with np.load(path) as z:
+                return dict(z)
+        value = compute()
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **value)
+        tmp.replace(path)
+        return value
+
+
+def comatcher_matches(model: CoMatcher, target: dict, sources: list[dict], tracks) -> tuple:
+    """Per source (K, 2) matches into the target, and the number of layers run."""
+    with torch.inference_mode():
+        pred = model(group_inputs(target, sources, tracks))
+    out = []
+    for k, f in enumerate(sources):
+        m0 = pred["matches0"][k, : len(f["keypoints"])].numpy()
+        out.append(np.stack([np.flatnonzero(m0 > -1), m0[m0 > -1]], -1).reshape(-1, 2))
+    return out, pred["stop"]
+
+
+def pairs_as_arrays(results: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {f"m{k}": idx for k, (idx, _) in enumerate(results)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--per-set", type=int, default=12, help="quadruplets per set")
+    parser.add_argument("--split", choices=sorted(SPLITS), default="eval")
+    parser.add_argument("--per-set", type=int, default=10, help="quadruplets per set")
     parser.add_argument("--keypoints", type=int, default=1024)
     parser.add_argument("--work", type=Path, default=Path("/tmp/groupmatch_quadruplets"))
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--sets", nargs="*", default=[*SYNTH, *REAL])
+    parser.add_argument("--cache", type=Path, default=ROOT / "out" / "bench_quads")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--sets", nargs="*", default=None, help="default: all of the split")
     parser.add_argument(
-        "--theta", type=float, nargs=2, default=None, help="CoMatcher theta (start, end)"
+        "--comatcher", nargs="*", default=DEFAULT_VARIANTS, help="CoMatcher confs (JSON)"
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    split = SPLITS[args.split]
+    seed = RANSAC_SEED[args.split]
     extractor = DISK({"max_keypoints": args.keypoints}, device="cpu")
-    lightglue = LightGlue(NO_ADAPT).eval()
-    extra = {} if args.theta is None else {"theta": tuple(args.theta)}
-    methods = {
-        "LightGlue pairwise": None,
-        "CoMatcher correlation only": CoMatcher({"multiview": False, **extra}).eval(),
-        "CoMatcher full (untrained gates)": CoMatcher(extra).eval(),
-    }
+    pair_matcher = LightGlueMatcher({"batch_size": 8}, device="cpu")
+    lightglue = {"full": LightGlue(NO_ADAPT).eval(), "adaptive": LightGlue().eval()}
+    variants = {v: CoMatcher(json.loads(v)).eval() for v in args.comatcher}
+    methods = [f"LightGlue {k}" for k in lightglue] + [f"CoMatcher {v}" for v in variants]
     rows = []
     start = time.time()
-    for set_name in args.sets:
-        scene, quads, names = scene_groups(set_name, args.work, args.per_set)
+    for set_name in args.sets or list(split):
+        scene, quads, names = scene_groups(set_name, split[set_name], args.work, args.per_set)
+        cache = Cache(args.cache / set_name)
         gt = load_ground_truth(scene)
-        resize = None if set_name in SYNTH else 1024
+        resize = None if split[set_name] is not None else 1024
+        kp = args.keypoints
         feats: dict[int, dict] = {}
-        stats = {k: {"err": [], "correct": 0, "total": 0} for k in methods}
+        stats = {k: {"err": [], "correct": 0, "total": 0, "stop": []} for k in methods}
         for quad in quads:
             for k in quad:
                 if k not in feats:
-                    image = read_image(scene / "images" / names[k])
-                    feats[k] = extract_image(extractor, image, resize)
+                    image = scene / "images" / names[k]
+                    feats[k] = cache.get(
+                        f"feats-{kp}-{names[k]}",
+                        lambda im=image, r=resize: extract_image(extractor, read_image(im), r),
+                    )
             target, sources = quad[0], quad[1:]
+            qkey = "-".join(map(str, quad))
             g = [gt[names[k]] for k in quad]
             cams = [camera(x) for x in g]
             src_feats = [feats[k] for k in sources]
-            tracks, _ = connect_group(src_feats, pair_matcher(lightglue), cams[1:])
+
+            def compute_tracks(src_feats=src_feats, cams=cams):
+                ids, _ = connect_group(src_feats, pair_matcher, cams[1:])
+                return {f"t{k}": t for k, t in enumerate(ids)}
+
+            cached = cache.get(f"tracks-{kp}-{qkey}", compute_tracks)
+            tracks = [cached[f"t{k}"] for k in range(len(sources))]
+            results = {}
+            for key, model in lightglue.items():
+                z = cache.get(
+                    f"lightglue-{key}-{kp}-{qkey}",
+                    lambda model=model, src=src_feats, tgt=feats[target]: pairs_as_arrays(
+                        [match_pair(model, f, tgt) for f in src]
+                    ),
+                )
+                results[f"LightGlue {key}"] = ([z[f"m{s}"] for s in range(len(sources))], None)
+            for v, model in variants.items():
+                results[f"CoMatcher {v}"] = comatcher_matches(
+                    model, feats[target], src_feats, tracks
+                )
             depth_t = g[0]["depth"]() if g[0]["depth"] else None
-            for method, model in methods.items():
-                if model is None:
-                    results = [match_pair(lightglue, f, feats[target]) for f in src_feats]
-                else:
-                    results = match_group(model, feats[target], src_feats, tracks)
-                for s, (matches, _) in enumerate(results):
+            for method, (pair_matches, stop) in results.items():
+                if stop is not None:
+                    stats[method]["stop"].append(stop)
+                for s, matches in enumerate(pair_matches):
                     f0, f1, g0 = src_feats[s], feats[target], g[s + 1]
                     tvg = verify_pair(
-                        cams[s + 1], f0["keypoints"], cams[0], f1["keypoints"], matches, 4.0, 0
+                        cams[s + 1], f0["keypoints"], cams[0], f1["keypoints"], matches, 4.0, seed
                     )
                     stats[method]["err"].append(pose_error(tvg, g0, g[0]))
                     depths = None if depth_t is None else (g0["depth"](), depth_t)
@@ -188,20 +279,43 @@ def main() -> None:
                     )
                     stats[method]["correct"] += int(ok.sum())
                     stats[method]["total"] += len(matches)
+        aucs = {method: pose_auc(np.array(st["err"])) for method, st in stats.items()}
         for method, st in stats.items():
-            auc = pose_auc(np.array(st["err"]))
+            full = method == "LightGlue full" or (
+                method.startswith("CoMatcher")
+                and variants[method.removeprefix("CoMatcher ")].conf["depth_confidence"] <= 0
+            )
+            ref = aucs["LightGlue full" if full else "LightGlue adaptive"][0]
             prec = 100 * st["correct"] / max(st["total"], 1)
             pairs = len(st["err"])
-            rows.append((set_name, len(quads), method, *auc, prec, st["total"] / max(pairs, 1)))
+            stop = f"{np.mean(st['stop']):.1f}" if st["stop"] else "-"
+            delta = "" if method.startswith("LightGlue") else f"{aucs[method][0] - ref:+.1f}"
+            rows.append(
+                (
+                    set_name,
+                    len(quads),
+                    method,
+                    *aucs[method],
+                    delta,
+                    prec,
+                    st["total"] / pairs,
+                    stop,
+                )
+            )
         print(f"{set_name}: {len(quads)} quadruplets, {time.time() - start:.0f} s", flush=True)
-    theta = [round(t, 3) for t in methods["CoMatcher full (untrained gates)"].theta[1:]]
-    print(f"\nDISK {args.keypoints} points; CoMatcher theta per layer 1..L-1: {theta}")
-    print("| set | quads | method | AUC@5 | AUC@10 | AUC@20 | precision % | matches/pair |")
-    print("|---|---|---|---|---|---|---|---|")
-    for set_name, nq, method, a5, a10, a20, prec, cnt in rows:
+    print(
+        f"\nsplit {args.split}, DISK {args.keypoints} points, RANSAC seed {seed}; CoMatcher "
+        "untrained (zero gates); stop: mean layers run per pass"
+    )
+    print(
+        "| set | quads | method | AUC@5 | AUC@10 | AUC@20 | ΔAUC@5 vs LightGlue same depth | "
+        "precision % | matches/pair | stop |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for set_name, nq, method, a5, a10, a20, delta, prec, cnt, stop in rows:
         print(
-            f"| {set_name} | {nq} | {method} | {a5:.1f} | {a10:.1f} | {a20:.1f} | {prec:.1f} | "
-            f"{cnt:.0f} |"
+            f"| {set_name} | {nq} | {method} | {a5:.1f} | {a10:.1f} | {a20:.1f} | {delta} | "
+            f"{prec:.1f} | {cnt:.0f} | {stop} |"
         )
 
 

@@ -12,21 +12,24 @@ import torch
 
 from groupmatch.connecting import connect_group
 from groupmatch.errors import GroupmatchError
+from groupmatch.matching import LightGlueMatcher
 from groupmatch.models.comatcher import (
     CoMatcher,
     SourceCrossBlock,
+    confident_mates,
     correlate,
+    correlation_weights,
     group_inputs,
     match_group,
     match_group_matches0,
     mates_tensor,
-    pair_matcher,
     theta_schedule,
 )
 from groupmatch.models.lightglue import LightGlue, apply_rotary, pad_features
 
 SCENE = Path(__file__).parents[1].parent / "shared" / "datasets" / "fountain-P11"
 NO_ADAPT = {"depth_confidence": -1, "width_confidence": -1}
+FULL = {"depth_confidence": -1}  # CoMatcher without adaptive depth
 OUT_KEYS = ("matches0", "matches1", "matching_scores0", "matching_scores1", "log_assignment")
 
 
@@ -63,7 +66,7 @@ def group():
         feats.append(f)
     sources = [feats[0], subset(feats[1], 200), feats[2], subset(feats[3], 230)]
     lightglue = LightGlue(NO_ADAPT).eval()
-    track_ids, _ = connect_group(sources, pair_matcher(lightglue))
+    track_ids, _ = connect_group(sources, LightGlueMatcher({"batch_size": 8}, device="cpu"))
     return {"sources": sources, "target": feats[4], "tracks": track_ids, "lightglue": lightglue}
 
 
@@ -93,8 +96,8 @@ def set_gates(model: CoMatcher, value: float) -> None:
 @pytest.mark.parametrize(
     "conf",
     [
-        {"correlation": False, "multiview": False},
-        {"correlation": False, "skip_zero_gates": False},  # zero-gate blocks computed
+        {"correlation": False, "multiview": False, "depth_confidence": -1},
+        {"correlation": False, "skip_zero_gates": False, "depth_confidence": -1},  # gates run
     ],
     ids=["trunk", "zero-gates"],
 )
@@ -121,13 +124,119 @@ def test_zero_gates_without_correlation_equal_parallel_lightglue(group, conf, dt
 
 
 def test_one_source_is_lightglue(group):
-    model = CoMatcher().eval()  # correlation and multiview on: nothing to share with one source
+    # Correlation and multiview on: nothing to share with one source.
+    model = CoMatcher(depth_confidence=-1).eval()
     source, target = group["sources"][1], group["target"]
     got = match_group(model, target, [source], [np.full(len(source["keypoints"]), -1)])
     ref = lightglue_pair(group["lightglue"], source, target, torch.float32)
     m0 = ref["matches0"][0].numpy()
     np.testing.assert_array_equal(got[0][0], np.stack([np.flatnonzero(m0 > -1), m0[m0 > -1]], 1))
     np.testing.assert_allclose(got[0][1], ref["matching_scores0"][0].numpy()[m0 > -1], atol=1e-5)
+
+
+def lightglue_batch(model: LightGlue, pairs: list[tuple[dict, dict]]) -> dict:
+    data = {}
+    for i in (0, 1):
+        data.update({f"{k}{i}": v for k, v in pad_features([p[i] for p in pairs]).items()})
+    with torch.inference_mode():
+        return model(data)
+
+
+def test_adaptive_depth_one_source_equals_adaptive_lightglue(group):
+    """M = 1: CoMatcher's early stop is LightGlue's (depth adaptivity on, width off)."""
+    model = CoMatcher().eval()
+    lightglue = LightGlue(width_confidence=-1).eval()
+    target = group["target"]
+    stops = []
+    for k, source in enumerate(group["sources"]):
+        data = group_inputs(target, [source], [group["tracks"][k]])
+        pred = run(model, data)
+        ref = lightglue_pair(lightglue, source, target, torch.float32)
+        assert pred["stop"] == ref["stop"]
+        assert pred["confidences"].shape == (min(ref["stop"], 8), 1, len(source["keypoints"]))
+        assert torch.equal(pred["matches0"][0], ref["matches0"][0])
+        assert torch.equal(pred["matches1"][0], ref["matches1"][0])
+        torch.testing.assert_close(
+            pred["matching_scores0"][0], ref["matching_scores0"][0], atol=1e-5, rtol=0
+        )
+        stops.append(ref["stop"])
+    assert min(stops) < 9  # the pairs really stop early
+
+
+def test_adaptive_depth_stops_each_pair_at_its_lightglue_depth(group):
+    """M = 4, zero gates, no correlation: every pair stops where single-pair adaptive LightGlue
+    stops and has its matches, although pairs that stopped stay in the pass as context."""
+    sources, target = group["sources"], group["target"]
+    lightglue = LightGlue(width_confidence=-1).eval()
+    singles = [lightglue_pair(lightglue, f, target, torch.float32) for f in sources]
+    pred = run(CoMatcher(correlation=False).eval(), group_inputs(target, sources, group["tracks"]))
+    own = [r["stop"] for r in singles]
+    assert pred["stops"].tolist() == own and pred["stop"] == max(own)
+    assert len(set(own)) > 1 and max(own) < 9  # pairs stop at different layers
+    for k, f in enumerate(sources):
+        n = len(f["keypoints"])
+        assert torch.equal(pred["matches0"][k, :n], singles[k]["matches0"][0])
+        assert torch.equal(pred["matches1"][k], singles[k]["matches1"][0])
+        torch.testing.assert_close(
+            pred["matching_scores0"][k, :n], singles[k]["matching_scores0"][0], atol=1e-5, rtol=0
+        )
+        # Confidences exist up to the pair's own stop, NaN after it.
+        conf = pred["confidences"][:, k, :n]
+        assert conf.shape[0] == min(max(own), 8)
+        assert not conf[: own[k]].isnan().any() and conf[own[k] :].isnan().all()
+
+
+def test_adaptive_depth_with_stopped_pairs_as_context(group):
+    """Gated and correlated: pairs stop at different layers, and those that stop first have the
+    results of a full-depth pass cut at that layer (the model is the same up to there)."""
+    sources, target = group["sources"], group["target"]
+    model = CoMatcher(theta=(0.95, 0.99)).eval()
+    set_gates(model, 0.1)
+    data = group_inputs(target, sources, group["tracks"])
+    pred = run(model, data)
+    stops = pred["stops"]
+    assert stops.min() < stops.max() <= 9 and pred["stop"] == int(stops.max())
+    # Run everything to the first pair's stopping layer: the pairs stopping there agree.
+    first = int(stops.min())
+    capped = CoMatcher(theta=(0.95, 0.99), depth_confidence=-1).eval()
+    capped.load_state_dict(model.state_dict())
+    capped.lightglue.conf["n_layers"] = first
+    ref = run(capped, data)
+    for k in torch.nonzero(stops == first).squeeze(1).tolist():
+        assert torch.equal(pred["matches0"][k], ref["matches0"][k])
+
+
+def test_adaptive_depth_only_in_inference(group):
+    """Training (grad enabled) and depth_confidence -1 run all layers; inference stops early."""
+    sources, target = group["sources"][:2], group["target"]
+    data = group_inputs(target, sources, group["tracks"][:2])
+    model = CoMatcher()
+    assert run(model.eval(), data)["stop"] < 9
+    model.train()
+    pred = model(data)  # gradients enabled, as in training
+    assert pred["stop"] == 9 and pred["confidences"].shape == (8, 2, 256)
+    assert pred["log_assignment"].requires_grad
+    with torch.no_grad():
+        assert model.eval()(data)["stop"] < 9
+        assert model.train()(data)["stop"] == 9
+    assert run(CoMatcher(depth_confidence=-1).eval(), data)["stop"] == 9
+
+
+def test_confident_mates_and_rows_without_mates():
+    conf = torch.tensor([[0.2, 0.9], [0.5, 0.1], [0.9, 0.3]])
+    mates = torch.full((3, 3, 2), -1)
+    mates[0, 1, 0], mates[0, 2, 0] = 1, 0  # point 0 of source 0: mates 0.1 and 0.9
+    mates[1, 0, 1], mates[2, 0, 0] = 0, 0  # mates 0.2 (> 0.1) and 0.2 (< 0.9)
+    kept = confident_mates(conf, mates)
+    assert kept[0, 1, 0] == -1 and kept[0, 2, 0] == 0
+    assert kept[1, 0, 1] == 0 and kept[2, 0, 0] == -1
+    assert (kept[mates < 0] == -1).all()
+    # An affected row whose mates were all dropped keeps its own distribution.
+    rows, sources, weights = correlation_weights(conf, kept, torch.tensor([[True, False]] * 3))
+    assert rows.tolist() == [0, 2, 4]
+    torch.testing.assert_close(weights[2], torch.tensor([1.0, 0, 0, 0]))
+    torch.testing.assert_close(weights[0], torch.tensor([0.2, 0, 0, 0.8]))
+    assert sources[0, 3] == 2 * 2 + 0
 
 
 def test_mates_tensor_from_tracks():
@@ -237,15 +346,15 @@ def test_source_cross_geometric_constraint():
 
 def test_multiview_blocks_and_correlation_change_the_output(group):
     data = group_inputs(group["target"], group["sources"], group["tracks"])
-    base = run(CoMatcher({"correlation": False}).eval(), data)
-    gated = CoMatcher({"correlation": False}).eval()
+    base = run(CoMatcher({"correlation": False, **FULL}).eval(), data)
+    gated = CoMatcher({"correlation": False, **FULL}).eval()
     set_gates(gated, 0.5)
     out = run(gated, data)
     assert (out["log_assignment"] - base["log_assignment"]).abs()[
         :, :-1, :-1
     ].nan_to_num().max() > 0.1
     # Correlation with every point under the threshold mixes every point that has mates.
-    corr = run(CoMatcher({"multiview": False, "theta": (1.0, 1.0)}).eval(), data)
+    corr = run(CoMatcher({"multiview": False, "theta": (1.0, 1.0), **FULL}).eval(), data)
     changed = (corr["matching_scores0"] - base["matching_scores0"]).abs() > 1e-4
     assert changed.sum() > 20
     # Points without mates in any source see only changed context through the target.

@@ -18,11 +18,27 @@ copied). Each of the L layers is:
 
 Source and Target Cross enter through ``x + g * MLP([x | m])`` with a per-channel gate ``g``
 initialised to ``gate_init`` (0): untrained, they are the identity, and with ``correlation`` off the
-model reproduces LightGlue pair by pair. Adaptive depth and width are off (not needed here).
+model reproduces LightGlue pair by pair (with the same depth adaptivity, width pruning off).
 
-Confidences: layer ``l >= 1`` uses LightGlue's ``token_confidence[l - 1]`` on its input (the output
-of layer ``l - 1``, which that head was trained on); layer 0 has no correlation. Thresholds
-``theta`` default to a linear rise 0.5 -> 0.9 over layers 1..L-1 (the paper gives no values).
+Confidences: after each layer ``l < L - 1`` LightGlue's ``token_confidence[l]`` scores every point;
+the source points' values drive the correlation of layer ``l + 1`` (the head was trained on that
+layer's input). Thresholds ``theta`` default to a linear rise over layers 1..L-1 (the paper gives
+no values); with ``confident_mates`` a point only borrows from mates more confident than itself.
+
+Adaptive depth (``depth_confidence``, inference only: eval mode with gradients disabled): after
+layer ``l < L - 1``, LightGlue's stopping rule (more than ``depth_confidence`` of the points of the
+source and of the target copy at or above the layer's confidence threshold) is evaluated for every
+source-target pair still running. A pair that passes takes its result from the match head of that
+layer (as LightGlue does) and stops being updated, but stays in the pass as context: the running
+pairs still attend to its features in Source Cross and Target Cross, and its points still serve
+as track mates in the correlation (their attention distributions come from the frozen features
+and the current layer's projections). The pass ends when every pair has stopped; ``stops`` gives
+each pair's depth, ``stop`` the pass's. With zero gates and no correlation every pair is then
+single-pair adaptive LightGlue (width pruning off). Width pruning is not offered: Target
+Cross needs the same target points in every copy, and Source Cross and the correlation index
+source points by their track mates, so per-pair point sets would need re-indexing every layer;
+on CPU at 1024 points LightGlue's pruning saves little anyway (measured: the adaptive time is
+that of its mean depth).
 
 Shapes: ``M`` sources, ``N`` (padded) source keypoints, ``T`` target keypoints, ``D`` feature dim,
 ``H`` heads, ``Dh = D / H``. Keypoints in LightGlue's pixel convention (top-left pixel centre at 0).
@@ -111,12 +127,24 @@ class _GatedBlock(nn.Module):
         """``x + g * MLP([x | message])``."""
         return x + self.gate * self.ffn(torch.cat([x, message], -1))
 
+    def update_rows(
+        self, x: torch.Tensor, message: torch.Tensor, active: torch.Tensor | None
+    ) -> torch.Tensor:
+        """:meth:`update` of the ``active`` (M,) rows of x (M, ...) only, given their messages."""
+        if active is None:
+            return self.update(x, message)
+        out = x.clone()
+        out[active] = self.update(x[active], message)
+        return out
+
 
 class SourceCrossBlock(_GatedBlock):
     """Attention from every source to every other source, with the track-mate constraint.
 
-    ``forward(x, encoding, mask, mates, geometric=True)``: x (M, N, D), encoding (2, M, 1, N, Dh)
-    (LightGlue's rotary encoding of each source), mask (M, N) bool or None, mates (M, M, N) long.
+    ``forward(x, encoding, mask, mates, geometric=True, active=None)``: x (M, N, D), encoding
+    (2, M, 1, N, Dh) (LightGlue's rotary encoding of each source), mask (M, N) bool or None,
+    mates (M, M, N) long, ``active`` (M,) bool or None (all): only active sources are updated
+    (inactive ones still serve as keys).
     """
 
     def message(
@@ -126,10 +154,15 @@ class SourceCrossBlock(_GatedBlock):
         mask: torch.Tensor | None,
         mates: torch.Tensor,
         geometric: bool = True,
+        active: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Messages (M, N, D): per other view a softmax over its points, then the mean."""
+        """Messages (M, N, D), or (A, N, D) to the active sources: per other view a softmax over
+        its points, then the mean."""
         m, n, _ = x.shape
         pi, pj = off_diagonal_pairs(m, x.device)
+        if active is not None:
+            keep = active[pi]
+            pi, pj = pi[keep], pj[keep]
         q, k, v = self.qkv(x)
         mate = mates[pi, pj]  # (P, N)
         has = mate >= 0
@@ -148,7 +181,8 @@ class SourceCrossBlock(_GatedBlock):
             0, pi, out * weight[:, None, None, None]
         )
         count = x.new_zeros(m).index_add_(0, pi, weight).clamp(min=1)
-        return self.out_proj(merge_heads(total / count[:, None, None, None]))
+        total = total / count[:, None, None, None]
+        return self.out_proj(merge_heads(total if active is None else total[active]))
 
     def _geometric_attention(
         self,
@@ -184,7 +218,8 @@ class SourceCrossBlock(_GatedBlock):
         if k0:
             plain_idx = order[:, n - k0 :]
             res = self.inner_attn(rows(qi, plain_idx), k[pj], v[pj], attn_mask, scale=scale)
-            out.scatter_(2, plain_idx[:, None, :, None].expand(-1, qi.shape[1], -1, dh), res)
+            # out of place: the result is read again below and must stay differentiable
+            out = out.scatter(2, plain_idx[:, None, :, None].expand(-1, qi.shape[1], -1, dh), res)
         if k1:
             rot_idx = order[:, :k1]
             w = mate.gather(1, rot_idx).clamp(min=0)  # mate of each gathered row
@@ -196,7 +231,7 @@ class SourceCrossBlock(_GatedBlock):
             # Only the gathered rows that really have a mate overwrite the plain result.
             real = (torch.arange(k1, device=q.device)[None] < count[:, None])[:, None, :, None]
             idx = rot_idx[:, None, :, None].expand(-1, qi.shape[1], -1, dh)
-            out.scatter_(2, idx, torch.where(real, res, out.gather(2, idx)))
+            out = out.scatter(2, idx, torch.where(real, res, out.gather(2, idx)))
         return out
 
     def forward(
@@ -206,26 +241,31 @@ class SourceCrossBlock(_GatedBlock):
         mask: torch.Tensor | None,
         mates: torch.Tensor,
         geometric: bool = True,
+        active: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        return self.update(x, self.message(x, encoding, mask, mates, geometric))
+        message = self.message(x, encoding, mask, mates, geometric, active)
+        return self.update_rows(x, message, active)
 
 
 class TargetCrossBlock(_GatedBlock):
     """Each target point attends to the same point in the other M - 1 target copies.
 
-    ``forward(x)``: x (M, T, D), the target copies; returns (M, T, D).
+    ``forward(x, active=None)``: x (M, T, D), the target copies; returns (M, T, D) with only the
+    ``active`` (M,) bool copies updated (all when None; the others still serve as keys).
     """
 
-    def message(self, x: torch.Tensor) -> torch.Tensor:
+    def message(self, x: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
+        """Messages (M, T, D), or (A, T, D) to the active copies."""
         m = x.shape[0]
         q, k, v = self.qkv(x)  # (M, H, T, Dh)
-        sim = torch.einsum("ihtd,jhtd->htij", q, k) * self.head_dim**-0.5
-        eye = torch.eye(m, dtype=torch.bool, device=x.device)
-        probs = sim.masked_fill(eye, -float("inf")).softmax(-1)
+        views = torch.arange(m, device=x.device)
+        rows = views if active is None else views[active]
+        sim = torch.einsum("ihtd,jhtd->htij", q[rows], k) * self.head_dim**-0.5
+        probs = sim.masked_fill(rows[:, None] == views[None], -float("inf")).softmax(-1)
         return self.out_proj(merge_heads(torch.einsum("htij,jhtd->ihtd", probs, v)))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.update(x, self.message(x))
+    def forward(self, x: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
+        return self.update_rows(x, self.message(x, active), active)
 
 
 def correlation_weights(
@@ -238,14 +278,14 @@ def correlation_weights(
     ``sources`` (A, M + 1) the rows they mix (u itself first, then its mate in each view, or u
     again with weight 0 where there is none) and ``weights`` (A, M + 1): ``c_u`` for u and
     ``(1 - c_u) c_v / sum c_v`` for the mates v, so that
-    ``alpha'_u = sum_k weights[k] alpha[sources[k]]``.
+    ``alpha'_u = sum_k weights[k] alpha[sources[k]]``. A row without mates keeps weight 1 on u.
     """
     m, n = conf.shape
     rows = torch.nonzero(affected.reshape(-1)).squeeze(1)
     i, u = rows // n, rows % n
     others = mates[i, :, u]  # (A, M): mate of u in each view, -1 for none (and for i itself)
     has = others >= 0
-    c_u = conf.reshape(-1)[rows]
+    c_u = torch.where(has.any(1), conf.reshape(-1)[rows], 1)
     mate_rows = torch.arange(m, device=conf.device)[None] * n + others.clamp(min=0)
     c_v = torch.where(has, conf.reshape(-1)[mate_rows], 0)
     c_v = c_v / c_v.sum(1, keepdim=True).clamp(min=torch.finfo(conf.dtype).tiny)
@@ -253,6 +293,34 @@ def correlation_weights(
     sources = torch.cat([rows[:, None], torch.where(has, mate_rows, rows[:, None])], 1)
     weights = torch.cat([c_u[:, None], mate_weights], 1)
     return rows, sources, weights
+
+
+def confident_mates(conf: torch.Tensor, mates: torch.Tensor) -> torch.Tensor:
+    """``mates`` (M, M, N) with the mates that are not more confident than their point set to
+    -1: ``conf[j, mates[i, j, u]] > conf[i, u]``; conf (M, N)."""
+    m, n = conf.shape
+    mate_conf = conf[None].expand(m, m, n).gather(2, mates.clamp(min=0))
+    return mates.masked_fill((mates < 0) | (mate_conf <= conf[:, None, :]), -1)
+
+
+def pairs_confident(
+    token_s: torch.Tensor,
+    token_t: torch.Tensor,
+    mask_s: torch.Tensor | None,
+    threshold: float,
+    min_ratio: float,
+) -> torch.Tensor:
+    """LightGlue's stopping rule per source-target pair: (M,) bool, True where more than
+    ``min_ratio`` of the source's real points and the target copy's points have a token
+    confidence of at least ``threshold``; token_s (M, N), token_t (M, T), mask_s (M, N) or None.
+    A pair with no points on one side counts as confident (nothing to match)."""
+    unsure_s = token_s < threshold
+    if mask_s is not None:
+        unsure_s &= mask_s
+    n_s = token_s.new_full(token_s.shape[:1], token_s.shape[1]) if mask_s is None else mask_s.sum(1)
+    t = token_t.shape[1]
+    ratio = 1.0 - (unsure_s.sum(1) + (token_t < threshold).sum(1)).float() / (n_s + t)
+    return (ratio > min_ratio) | (n_s == 0) | (t == 0)
 
 
 def correlate(
@@ -274,12 +342,31 @@ def correlate(
     return out.reshape(h, m, n, t).transpose(0, 1)
 
 
+def _rows(t: torch.Tensor | None, active: torch.Tensor | None) -> torch.Tensor | None:
+    """The rows (dim 0) of the active pairs; all rows when ``active`` is None."""
+    return t if t is None or active is None else t[active]
+
+
+def _rows_enc(enc: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
+    """Rotary encodings (2, M, 1, N, Dh) of the active pairs."""
+    return enc if active is None else enc[:, active]
+
+
+def _put(t: torch.Tensor, active: torch.Tensor | None, rows: torch.Tensor) -> torch.Tensor:
+    """``t`` (M, ...) with the active rows replaced by ``rows`` (A, ...) (not in place)."""
+    if active is None:
+        return rows
+    out = t.clone()
+    out[active] = rows
+    return out
+
+
 class CoMatcher(nn.Module):
     """Multi-view matcher for one group: M sources against one target in one pass.
 
     ``CoMatcher(conf)`` or ``CoMatcher(**conf)``; see ``default_conf``. Contains a LightGlue
-    (``self.lightglue``, adaptivity off) whose trunk and heads it runs, plus the new
-    ``source_cross`` and ``target_cross`` blocks (one per layer).
+    (``self.lightglue``, adaptivity off: CoMatcher applies its own) whose trunk and heads it runs,
+    plus the new ``source_cross`` and ``target_cross`` blocks (one per layer).
     """
 
     default_conf = {
@@ -289,6 +376,8 @@ class CoMatcher(nn.Module):
         "geometric": True,  # track-mate constraint in Source Cross
         "correlation": True,  # multi-view feature correlation in the two-view cross-attention
         "theta": (0.5, 0.9),  # (start, end) over layers 1..L-1, or L-1 values
+        "confident_mates": False,  # correlation only borrows from more confident mates
+        "depth_confidence": 0.95,  # adaptive depth in inference (as LightGlue's), -1 disables
         "filter_threshold": 0.1,
         "gate_init": 0.0,
         "skip_zero_gates": True,  # skip Source/Target Cross whose gate is exactly zero (identity)
@@ -359,8 +448,11 @@ class CoMatcher(nn.Module):
 
         Output, per source-target pair: ``matches0`` (M, N) long index into the target or -1,
         ``matching_scores0`` (M, N), ``matches1`` (M, T), ``matching_scores1`` (M, T),
-        ``log_assignment`` (M, N+1, T+1), ``confidences`` (L-1, M, N) the token confidence of
-        each source point at the input of layers 1..L-1 (used by the correlation).
+        ``log_assignment`` (M, N+1, T+1) from the match head of the pair's last layer, ``stops``
+        (M,) long the layers each pair ran (L unless adaptive depth stopped it early), ``stop``
+        (int) their maximum, the layers the pass ran; ``confidences`` (min(stop, L-1), M, N)
+        the token confidence of each source point after layers 0.. (the input of layers 1..;
+        used by the correlation and the stopping rule), NaN after its pair stopped.
         """
         lg = self.lightglue
         kpts_s, desc_s = data["keypoints_s"], data["descriptors_s"]
@@ -407,31 +499,73 @@ class CoMatcher(nn.Module):
         multiview = self.conf["multiview"] and m > 1
         correlation = self.conf["correlation"] and m > 1 and bool((mates >= 0).any())
         has_mate = (mates >= 0).any(1)  # (M, N)
+        adaptive = self.adaptive_depth()
+        geometric = self.conf["geometric"]
+        # Pairs still running (None: all). A pair that has stopped keeps its features, which the
+        # others still see through Source Cross, Target Cross and the correlation.
+        active: torch.Tensor | None = None
+        stops = torch.full((m,), n_layers, dtype=torch.long, device=device)
+        scores = None
+        conf_now = None  # (M, N) each source point's latest confidence
         confidences = []
         for i in range(n_layers):
             layer = lg.transformers[i]
-            if i > 0:
-                confidences.append(lg.token_confidence[i - 1].token(x_s.detach()).squeeze(-1))
-            x_s = layer.self_attn(x_s, enc_s, mask_s)
-            x_t = layer.self_attn(x_t, enc_t, None)
+            sub_mask = _rows(mask_s, active)
+            x_s = _put(
+                x_s, active, layer.self_attn(_rows(x_s, active), _rows_enc(enc_s, active), sub_mask)
+            )
+            x_t = _put(
+                x_t, active, layer.self_attn(_rows(x_t, active), _rows_enc(enc_t, active), None)
+            )
             if multiview:
                 sc, tc = self.source_cross[i], self.target_cross[i]
                 if not (self.conf["skip_zero_gates"] and sc.is_identity()):
-                    x_s = sc(x_s, enc_s, mask_s, mates, self.conf["geometric"])
+                    x_s = sc(x_s, enc_s, mask_s, mates, geometric, active)
                 if not (self.conf["skip_zero_gates"] and tc.is_identity()):
-                    x_t = tc(x_t)
-            affected = None
+                    x_t = tc(x_t, active)
+            affected, layer_mates, layer_has = None, mates, has_mate
             if correlation and i > 0:
-                affected = (confidences[-1] < self.theta[i]) & has_mate
+                if self.conf["confident_mates"]:
+                    layer_mates = confident_mates(conf_now, mates)
+                    layer_has = (layer_mates >= 0).any(1)
+                affected = (conf_now < self.theta[i]) & layer_has
+                if active is not None:
+                    affected &= active[:, None]
                 affected = affected if bool(affected.any()) else None
             if affected is None:
-                x_s, x_t = layer.cross_attn(x_s, x_t, mask_s, None)
+                new_s, new_t = layer.cross_attn(_rows(x_s, active), _rows(x_t, active), sub_mask)
+                x_s, x_t = _put(x_s, active, new_s), _put(x_t, active, new_t)
             else:
                 x_s, x_t = self._correlated_cross(
-                    layer.cross_attn, x_s, x_t, mask_s, mates, confidences[-1], affected
+                    layer.cross_attn, x_s, x_t, mask_s, layer_mates, conf_now, affected, active
                 )
+            if i == n_layers - 1:
+                break
+            head = lg.token_confidence[i].token
+            token_s = head(_rows(x_s, active).detach()).squeeze(-1)
+            conf_now = token_s if active is None else _put(conf_now, active, token_s)
+            confidences.append(
+                conf_now if active is None else conf_now.masked_fill(~active[:, None], torch.nan)
+            )
+            if not adaptive:
+                continue
+            token_t = head(_rows(x_t, active).detach()).squeeze(-1)
+            th, ratio = lg.confidence_thresholds[i], self.conf["depth_confidence"]
+            done = pairs_confident(token_s, token_t, sub_mask, th, ratio)
+            if not bool(done.any()):
+                continue
+            running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
+            finished = running.clone()
+            finished[running] = done
+            scores = self._store_scores(scores, finished, i, x_s, x_t, mask_s)
+            stops[finished] = i + 1
+            active = running & ~finished
+            if not bool(active.any()):
+                break
+        if active is None or bool(active.any()):
+            running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
+            scores = self._store_scores(scores, running, n_layers - 1, x_s, x_t, mask_s)
 
-        scores = lg.log_assignment[n_layers - 1].scores(x_s, x_t, mask_s, None)
         m0, m1, ms0, ms1 = filter_matches(scores, self.conf["filter_threshold"])
         if mask_s is not None:
             m0, ms0 = m0.masked_fill(~mask_s, -1), ms0.masked_fill(~mask_s, 0)
@@ -446,7 +580,36 @@ class CoMatcher(nn.Module):
             "matching_scores1": ms1,
             "log_assignment": scores,
             "confidences": conf_out,
+            "stop": int(stops.max()),
+            "stops": stops,
         }
+
+    def _store_scores(
+        self,
+        scores: torch.Tensor | None,
+        pairs: torch.Tensor,
+        layer: int,
+        x_s: torch.Tensor,
+        x_t: torch.Tensor,
+        mask_s: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Log assignments (M, N+1, T+1) with the rows of ``pairs`` (M,) bool from the match
+        head of ``layer``."""
+        head = self.lightglue.log_assignment[layer]
+        if scores is None and bool(pairs.all()):
+            return head.scores(x_s, x_t, mask_s, None)
+        part = head.scores(x_s[pairs], x_t[pairs], _rows(mask_s, pairs), None)
+        if scores is None:
+            scores = part.new_zeros((x_s.shape[0], *part.shape[1:]))
+        scores[pairs] = part
+        return scores
+
+    def adaptive_depth(self) -> bool:
+        """Early stopping applies: ``depth_confidence`` > 0, eval mode and no gradients (training
+        always runs, and supervises, every layer)."""
+        return (
+            self.conf["depth_confidence"] > 0 and not self.training and not torch.is_grad_enabled()
+        )
 
     @staticmethod
     def _correlated_cross(
@@ -457,17 +620,29 @@ class CoMatcher(nn.Module):
         mates: torch.Tensor,
         conf: torch.Tensor,
         affected: torch.Tensor,
+        active: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """LightGlue's cross-attention with the correlated distributions of affected rows.
 
         Only the rows that mix (affected points and their mates) get explicit probabilities;
-        the others keep the fused attention, so they equal LightGlue's messages.
+        the others keep the fused attention, so they equal LightGlue's messages. Only the
+        ``active`` pairs (M,) bool are updated; mates may lie in any pair.
         """
         m, n, _ = x_s.shape
         qk_s, v_s = block.project(x_s)
         qk_t, v_t = block.project(x_t)
-        msg_s = block.inner_attn(qk_s, qk_t, v_t, None, scale=1.0)  # (M, H, N, Dh)
-        msg_t = block.inner_attn(qk_t, qk_s, v_s, key_mask(mask_s), scale=1.0)
+        msg_s = block.inner_attn(
+            _rows(qk_s, active), _rows(qk_t, active), _rows(v_t, active), None, scale=1.0
+        )  # (A, H, N, Dh)
+        msg_t = block.inner_attn(
+            _rows(qk_t, active),
+            _rows(qk_s, active),
+            _rows(v_s, active),
+            key_mask(_rows(mask_s, active)),
+            scale=1.0,
+        )
+        views = torch.arange(m, device=x_s.device)
+        slot = views if active is None else torch.cumsum(active, 0) - 1  # pair -> row of msg_s
 
         rows, sources, weights = correlation_weights(conf, mates, affected)
         needed = torch.zeros(m * n, dtype=torch.bool, device=x_s.device)
@@ -486,10 +661,12 @@ class CoMatcher(nn.Module):
         msg_s = msg_s.clone()
         for i in torch.unique(view).tolist():
             here = view == i
-            msg_s[i][:, rows[here] % n] = mixed[:, here] @ v_t[i]
+            msg_s[slot[i]][:, rows[here] % n] = mixed[:, here] @ v_t[i]
         m_s = block.to_out(merge_heads(msg_s))
         m_t = block.to_out(merge_heads(msg_t))
-        return block.update(x_s, m_s), block.update(x_t, m_t)
+        new_s = block.update(_rows(x_s, active), m_s)
+        new_t = block.update(_rows(x_t, active), m_t)
+        return _put(x_s, active, new_s), _put(x_t, active, new_t)
 
     def _empty(
         self, m: int, n: int, t: int, n_layers: int, device: torch.device, dtype: torch.dtype
@@ -504,6 +681,8 @@ class CoMatcher(nn.Module):
             "matching_scores1": torch.zeros((m, t), device=device, dtype=dtype),
             "log_assignment": log,
             "confidences": torch.zeros((max(n_layers - 1, 0), m, n), device=device, dtype=dtype),
+            "stop": 0,
+            "stops": torch.zeros(m, dtype=torch.long, device=device),
         }
 
 
@@ -600,25 +779,6 @@ def match_group(
     ]
 
 
-def pair_matcher(lightglue: LightGlue, batch_size: int = 8):
-    """LightGlue as the callable ``connecting.connect_group`` expects: a list of (features0,
-    features1) -> a list of (matches0 (N0,) int64, or -1; scores0 (N0,) float32)."""
-    from .lightglue import match_pairs_batched
-
-    def match(pairs: list[tuple[dict, dict]]) -> list[tuple[np.ndarray, np.ndarray]]:
-        out = []
-        for (f0, _), (idx, sc) in zip(
-            pairs, match_pairs_batched(lightglue, pairs, batch_size), strict=True
-        ):
-            m0 = np.full(len(f0["keypoints"]), -1, np.int64)
-            s0 = np.zeros(len(f0["keypoints"]), np.float32)
-            m0[idx[:, 0]], s0[idx[:, 0]] = idx[:, 1], sc
-            out.append((m0, s0))
-        return out
-
-    return match
-
-
 def load_comatcher(
     weights: str | Path | None = None,
     mv_weights: str | Path | None = None,
@@ -634,12 +794,13 @@ __all__ = [
     "SourceCrossBlock",
     "TargetCrossBlock",
     "correlate",
+    "confident_mates",
     "correlation_weights",
     "group_inputs",
     "load_comatcher",
     "match_group",
     "match_group_matches0",
     "mates_tensor",
-    "pair_matcher",
+    "pairs_confident",
     "theta_schedule",
 ]

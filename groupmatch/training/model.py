@@ -9,57 +9,17 @@ target copies).
 
 from __future__ import annotations
 
-import types
-
 import torch
 from torch import nn
 
-from ..models.comatcher import CoMatcher, SourceCrossBlock
-from ..models.lightglue import apply_rotary
+from ..models.comatcher import CoMatcher
 
 MODEL_KEYS = ("multiview", "geometric", "correlation", "theta", "filter_threshold", "flash")
 
 
-def _geometric_attention(self, q, k, v, encoding, pi, pj, mate, attn_mask, scale):
-    """:meth:`SourceCrossBlock._geometric_attention` without in-place scatters, so that
-    autograd can differentiate it (the model's version writes into a tensor it also reads)."""
-    p, n = mate.shape
-    has = mate >= 0
-    count = has.sum(1)
-    order = torch.sort((~has).to(torch.uint8), dim=1, stable=True).indices
-    k1, k0 = int(count.max()), int((n - count).max())
-    dh = q.shape[-1]
-
-    def rows(t, idx):
-        return t.gather(2, idx[:, None, :, None].expand(-1, t.shape[1], -1, t.shape[-1]))
-
-    qi = q[pi]
-    out = qi.new_zeros(qi.shape)
-    if k0:
-        plain_idx = order[:, n - k0 :]
-        res = self.inner_attn(rows(qi, plain_idx), k[pj], v[pj], attn_mask, scale=scale)
-        out = out.scatter(2, plain_idx[:, None, :, None].expand(-1, qi.shape[1], -1, dh), res)
-    if k1:
-        rot_idx = order[:, :k1]
-        w = mate.gather(1, rot_idx).clamp(min=0)
-        enc_j = encoding[:, pj, 0]
-        enc_w = enc_j.gather(2, w[None, :, :, None].expand(2, -1, -1, dh))[:, :, None]
-        q_rot = apply_rotary(enc_w, rows(qi, rot_idx))
-        k_rot = apply_rotary(encoding, k)[pj]
-        res = self.inner_attn(q_rot, k_rot, v[pj], attn_mask, scale=scale)
-        real = (torch.arange(k1, device=q.device)[None] < count[:, None])[:, None, :, None]
-        idx = rot_idx[:, None, :, None].expand(-1, qi.shape[1], -1, dh)
-        out = out.scatter(2, idx, torch.where(real, res, out.gather(2, idx)))
-    return out
-
-
 def build_model(conf: dict) -> CoMatcher:
     """CoMatcher with the pretrained DISK-LightGlue trunk and fresh (zero-gated) modules."""
-    model = CoMatcher({k: conf[k] for k in MODEL_KEYS if k in conf})
-    for block in model.source_cross:
-        if isinstance(block, SourceCrossBlock):
-            block._geometric_attention = types.MethodType(_geometric_attention, block)
-    return model
+    return CoMatcher({k: conf[k] for k in MODEL_KEYS if k in conf})
 
 
 def set_trainable(model: CoMatcher, train_trunk: bool = False, train_confidence: bool = False):
