@@ -22,8 +22,11 @@ model reproduces LightGlue pair by pair (with the same depth adaptivity, width p
 
 Confidences: after each layer ``l < L - 1`` LightGlue's ``token_confidence[l]`` scores every point;
 the source points' values drive the correlation of layer ``l + 1`` (the head was trained on that
-layer's input). Thresholds ``theta`` default to a linear rise over layers 1..L-1 (the paper gives
-no values); with ``confident_mates`` a point only borrows from mates more confident than itself.
+layer's input). The paper gives no thresholds ``theta``; the default is LightGlue's own threshold
+for that head (0.9 at layer 1 down to 0.8: "unsure" means what LightGlue's early stop means), chosen
+over linear schedules on the tuning split of ``benchmarks/bench_quadruplets.py``. With
+``confident_mates`` a point only borrows from mates more confident than itself (off by default:
+no better on that split).
 
 Adaptive depth (``depth_confidence``, inference only: eval mode with gradients disabled): after
 layer ``l < L - 1``, LightGlue's stopping rule (more than ``depth_confidence`` of the points of the
@@ -375,7 +378,9 @@ class CoMatcher(nn.Module):
         "multiview": True,  # Source Cross and Target Cross
         "geometric": True,  # track-mate constraint in Source Cross
         "correlation": True,  # multi-view feature correlation in the two-view cross-attention
-        "theta": (0.5, 0.9),  # (start, end) over layers 1..L-1, or L-1 values
+        # Per-layer correlation threshold: "lightglue" (LightGlue's confidence threshold of the
+        # head that scored the points, 0.9 -> 0.8), (start, end) over layers 1..L-1, or L-1 values
+        "theta": "lightglue",
         "confident_mates": False,  # correlation only borrows from more confident mates
         "depth_confidence": 0.95,  # adaptive depth in inference (as LightGlue's), -1 disables
         "filter_threshold": 0.1,
@@ -400,7 +405,10 @@ class CoMatcher(nn.Module):
         )
         lg = self.lightglue.conf
         d, h, n = lg["descriptor_dim"], lg["num_heads"], lg["n_layers"]
-        self.theta = theta_schedule(conf["theta"], n) if n > 0 else []
+        if conf["theta"] == "lightglue":
+            self.theta = [0.0, *self.lightglue.confidence_thresholds[: n - 1]][:n]
+        else:
+            self.theta = theta_schedule(conf["theta"], n) if n > 0 else []
         gate = conf["gate_init"]
         self.source_cross = nn.ModuleList(
             [SourceCrossBlock(d, h, gate, conf["flash"]) for _ in range(n)]
