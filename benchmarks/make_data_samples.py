@@ -31,7 +31,9 @@ def main() -> None:
         image = cv2.imread(str(path))
         h, w = image.shape[:2]
         scale = MAX_SIDE / max(h, w)
-        small = cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+        small = cv2.resize(
+            image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA
+        )
         cv2.imwrite(str(TARGET / "images" / path.name), small, [cv2.IMWRITE_JPEG_QUALITY, 90])
     for camera in rec.cameras.values():
         camera.rescale(scale)

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from groupmatch_cli.main import main
 
 
@@ -56,7 +55,9 @@ def test_refuses_foreign_nonempty_output(tmp_path, sample_fountain):
     out = tmp_path / "out"
     out.mkdir()
     (out / "precious.txt").write_text("keep me")
-    result = run("reconstruct", sample_fountain / "images", out, "--features", "sift", "--matcher", "nn")
+    result = run(
+        "reconstruct", sample_fountain / "images", out, "--features", "sift", "--matcher", "nn"
+    )
     assert result.exit_code == 2
     assert "is not empty and is not a groupmatch output" in _last_line(result)
     assert (out / "precious.txt").read_text() == "keep me"
@@ -84,7 +85,9 @@ def test_group_command(tmp_path):
     np.save(tmp_path / "o.npy", overlap)
     (tmp_path / "names.txt").write_text("a.jpg\nb.jpg\nc.jpg\nd.jpg\n")
     out = tmp_path / "g.json"
-    result = run("group", "--overlap", tmp_path / "o.npy", "--names", tmp_path / "names.txt", "-o", out)
+    result = run(
+        "group", "--overlap", tmp_path / "o.npy", "--names", tmp_path / "names.txt", "-o", out
+    )
     assert result.exit_code == 0, result.output
     import json
 

@@ -6,7 +6,9 @@ from groupmatch.errors import GroupmatchError
 
 def test_defaults_file_then_overrides(tmp_path):
     path = tmp_path / "c.yaml"
-    path.write_text("features:\n  type: sift\n  max_keypoints: 1000\nverification:\n  max_error: 2\n")
+    path.write_text(
+        "features:\n  type: sift\n  max_keypoints: 1000\nverification:\n  max_error: 2\n"
+    )
     config = load_config(path, {"features": {"max_keypoints": 500}, "seed": 3})
     assert config.features.type == "sift"
     assert config.features.max_keypoints == 500
@@ -28,7 +30,10 @@ def test_unknown_key_lists_valid_keys(tmp_path):
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("features:\n  max_keypoints: many\n", "features.max_keypoints must be int or null, got 'many'"),
+        (
+            "features:\n  max_keypoints: many\n",
+            "features.max_keypoints must be int or null, got 'many'",
+        ),
         ("features:\n  max_keypoints: true\n", "must be int or null, got True"),
         ("features:\n  type: orb\n", "features.type must be one of disk, sift, got 'orb'"),
         ("features: 3\n", "features must be a mapping"),
@@ -58,7 +63,9 @@ def test_shipped_presets_load():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1] / "configs"
-    presets = {p.stem: load_config(p) for p in root.glob("*.yaml") if not p.stem.startswith("train")}
+    presets = {
+        p.stem: load_config(p) for p in root.glob("*.yaml") if not p.stem.startswith("train")
+    }
     assert {"default", "fast", "pairwise-lightglue"} <= set(presets)
     assert presets["default"].to_dict() == Config().to_dict()  # the file spells out the defaults
     assert presets["fast"].matcher.type == "nn" and presets["fast"].features.type == "sift"

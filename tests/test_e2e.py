@@ -5,7 +5,6 @@ import json
 import pycolmap
 import pytest
 from click.testing import CliRunner
-
 from groupmatch_cli.main import main
 
 pytestmark = pytest.mark.slow

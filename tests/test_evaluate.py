@@ -36,7 +36,9 @@ def test_relative_pose_errors_are_zero_for_gt_and_inf_for_missing():
 
 
 def test_rotation_angle():
-    R = pycolmap.Rotation3d(np.array([0, 0, np.sin(np.radians(15)), np.cos(np.radians(15))])).matrix()
+    R = pycolmap.Rotation3d(
+        np.array([0, 0, np.sin(np.radians(15)), np.cos(np.radians(15))])
+    ).matrix()
     assert rotation_angle_deg(R) == pytest.approx(30.0)
 
 

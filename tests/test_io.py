@@ -44,7 +44,10 @@ def test_features_roundtrip_hloc_layout(tmp_path):
 def test_write_features_rejects_mismatched_descriptors(tmp_path):
     feats = _features(5)
     feats["descriptors"] = feats["descriptors"][:3]
-    with pytest.raises(ValueError, match="do not match 5 keypoints"), atomic_h5(tmp_path / "f.h5") as fd:
+    with (
+        pytest.raises(ValueError, match="do not match 5 keypoints"),
+        atomic_h5(tmp_path / "f.h5") as fd,
+    ):
         write_features(fd, "x", feats)
     assert not (tmp_path / "f.h5").exists()
     assert not (tmp_path / "f.h5.tmp").exists()

@@ -29,7 +29,9 @@ def test_padding_does_not_change_results():
     rng = np.random.default_rng(0)
     descs = [rng.normal(size=(n, 16)) for n in (30, 12, 0, 25)]
     descs = [d / np.linalg.norm(d, axis=1, keepdims=True) if len(d) else d for d in descs]
-    feats = [{"descriptors": d.astype(np.float32), "keypoints": np.zeros((len(d), 2))} for d in descs]
+    feats = [
+        {"descriptors": d.astype(np.float32), "keypoints": np.zeros((len(d), 2))} for d in descs
+    ]
     matcher = NearestNeighborMatcher()
     batch = [(feats[0], feats[1]), (feats[3], feats[0]), (feats[2], feats[1]), (feats[1], feats[2])]
     together = matcher(batch)
