@@ -126,3 +126,19 @@ def test_corrupt_weights(tmp_path, content):
         load_state_dict(path)
     with pytest.raises(GroupmatchError, match="does not exist"):
         load_state_dict(tmp_path / "missing.pt")
+
+
+def test_huge_image_is_resized_for_extraction(tmp_path):
+    rng = np.random.default_rng(5)
+    wide = cv2.resize(rng.integers(0, 255, (12, 1025, 3), dtype=np.uint8), (8200, 96))
+    cv2.imwrite(str(tmp_path / "wide.png"), wide)
+    _, names, skipped = extract(
+        tmp_path, tmp_path / "f.h5", {"type": "sift", "resize_max": 1600}, progress=False
+    )
+    assert names == ["wide.png"] and skipped == []
+    from groupmatch.io import read_features
+
+    feats = read_features(tmp_path / "f.h5", "wide.png")
+    assert list(feats["image_size"]) == [8200, 96]
+    assert len(feats["keypoints"]) > 0
+    assert feats["keypoints"][:, 0].max() > 4000  # keypoints in original pixels, not resized
