@@ -274,6 +274,11 @@ def reconstruct(
     config = config or Config()
     known_camera = parse_camera(config.camera.model, config.camera.params)
     names = list_images(image_dir)
+    if config.matcher.type != "nn" and config.features.type != "disk":
+        raise GroupmatchError(
+            f"--matcher {config.matcher.type} needs DISK features (its weights are DISK-LightGlue's"
+            "): use --features disk, or --matcher nn for SIFT"
+        )
     if config.image_list:
         names = read_image_list(config.image_list, names)
     if config.mapping.mapper not in MAPPERS:

@@ -122,3 +122,10 @@ def test_group_names_wrong_length(tmp_path):
     result = run("group", "--overlap", tmp_path / "o.npy", "--names", tmp_path / "names.txt")
     assert result.exit_code == 2
     assert "names" in _last_line(result)
+
+
+def test_sift_with_a_learned_matcher_is_refused_up_front(tmp_path, sample_fountain):
+    result = run("reconstruct", sample_fountain / "images", tmp_path / "out", "--features", "sift")
+    assert result.exit_code == 2
+    assert "--matcher comatcher needs DISK features" in _last_line(result)
+    assert not (tmp_path / "out").exists()

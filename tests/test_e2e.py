@@ -54,6 +54,8 @@ def test_fountain_with_true_intrinsics(fountain, tmp_path):
         out,
         "--features",
         "sift",
+        "--matcher",
+        "nn",
         "--quiet",
         "--resize-max",
         1024,
