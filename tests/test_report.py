@@ -100,6 +100,7 @@ def test_report_without_images_and_stale_pictures(run, tmp_path):
     out, images = run
     copy = tmp_path / "out"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("report*"))
+    (copy / "state.json").write_text('{"images": []}')  # a run that does not record its images
     (copy / "report").mkdir()
     (copy / "report" / "matches_7.png").write_bytes(b"old")
     page = write_report(copy).read_text()

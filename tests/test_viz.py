@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import cv2
@@ -273,7 +274,6 @@ def test_cli(run, tmp_path):
             ["matches", "{out}", "000.png", "nope.png", "--images", "{images}"],
             "image 'nope.png' is not in",
         ),
-        (["matches", "{out}", "000.png", "001.png"], "does not record its image folder"),
         (
             ["matches", "{out}", "000.png", "001.png", "--images", "{out}/none"],
             "image folder .* does not exist",
@@ -293,6 +293,24 @@ def test_cli_errors(run, args, message, tmp_path):
     assert res.output.startswith("error: ")
     assert not (tmp_path / "x.png").exists()
     assert re.search(message, res.output), res.output
+
+
+def test_image_folder_comes_from_the_run(run, tmp_path):
+    out, images = run
+    # reconstruct records its image folder in state.json, so --images is optional ...
+    res = CliRunner().invoke(
+        viz_cmd, ["matches", str(out), "000.png", "001.png", "-o", str(tmp_path / "a.png")]
+    )
+    assert res.exit_code == 0, res.output
+    # ... and an OUT without that record asks for it
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    (copy / "state.json").write_text(json.dumps({"images": []}))
+    res = CliRunner().invoke(
+        viz_cmd, ["matches", str(copy), "000.png", "001.png", "-o", str(tmp_path / "b.png")]
+    )
+    assert res.exit_code == 2
+    assert "does not record its image folder" in res.output
 
 
 def test_pair_not_matched(run, tmp_path):
