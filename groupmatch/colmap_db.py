@@ -17,7 +17,7 @@ import numpy as np
 import pycolmap
 
 from .errors import GroupmatchError
-from .io import read_features, read_matches
+from .io import read_features, read_matches_of_pairs
 
 pycolmap.logging.minloglevel = 2
 
@@ -153,9 +153,10 @@ def build_database(
     sizes = {n: tuple(int(v) for v in feats[n]["image_size"]) for n in names}
     cameras, cam_index = make_cameras(image_dir, names, sizes, known_camera)
 
-    def verify(pair):
+    matches = [m for m, _ in read_matches_of_pairs(matches_path, pairs)]
+
+    def verify(pair, m):
         a, b = pair
-        m, _ = read_matches(matches_path, a, b)
         tvg = verify_pair(
             cameras[cam_index[a]],
             feats[a]["keypoints"],
@@ -169,7 +170,7 @@ def build_database(
 
     threads = num_threads or min(4, os.cpu_count() or 1)
     with ThreadPoolExecutor(threads) as pool:
-        results = list(pool.map(verify, pairs))
+        results = list(pool.map(verify, pairs, matches))
 
     tmp = database_path.with_name(database_path.name + ".tmp")
     tmp.unlink(missing_ok=True)

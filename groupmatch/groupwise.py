@@ -29,7 +29,6 @@ def _stored(done: set[str], a: str, b: str) -> bool:
 def run(
     schedule: Schedule,
     names: Sequence[str],
-    groups: Sequence[Sequence[str]],
     read: Callable[[str], dict],
     comatcher,
     pairwise_matcher,

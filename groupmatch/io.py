@@ -127,19 +127,28 @@ def read_matches(path: Path | str, name0: str, name1: str) -> tuple[np.ndarray, 
 
     Works whichever order the pair was stored in; a pair that is not stored gives an error.
     """
+    return read_matches_of_pairs(path, [(name0, name1)])[0]
+
+
+def read_matches_of_pairs(
+    path: Path | str, pairs: list[tuple[str, str]]
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`read_matches` for many pairs, opening the file once."""
+    out = []
     with h5py.File(path, "r") as fd:
-        found = find_pair(fd, name0, name1)
-        if found is None:
-            raise KeyError(f"pair {name0} {name1} is not in {path}")
-        key, reverse = found
-        m0 = fd[key]["matches0"][()]
-        s0 = fd[key]["matching_scores0"][()]
-    valid = m0 > -1
-    idx = np.stack([np.flatnonzero(valid), m0[valid]], -1).astype(np.int64)
-    scores = s0[valid].astype(np.float32)
-    if reverse:
-        idx = idx[:, ::-1].copy()
-    return idx, scores
+        for name0, name1 in pairs:
+            found = find_pair(fd, name0, name1)
+            if found is None:
+                raise KeyError(f"pair {name0} {name1} is not in {path}")
+            key, reverse = found
+            m0 = fd[key]["matches0"][()]
+            s0 = fd[key]["matching_scores0"][()]
+            valid = m0 > -1
+            idx = np.stack([np.flatnonzero(valid), m0[valid]], -1).astype(np.int64)
+            if reverse:
+                idx = idx[:, ::-1].copy()
+            out.append((idx, s0[valid].astype(np.float32)))
+    return out
 
 
 def list_pairs_in_matches(path: Path | str) -> set[str]:

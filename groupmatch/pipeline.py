@@ -145,11 +145,6 @@ def make_pairwise_matcher(config: Config):
         if ratio is None and config.features.type == "sift":
             ratio = 0.8
         return NearestNeighborMatcher({"ratio_test": ratio})
-    if config.features.type != "disk":
-        raise GroupmatchError(
-            f"--matcher {kind} needs DISK features (its weights are DISK-LightGlue's): "
-            "use --features disk, or --matcher nn for SIFT"
-        )
     from .matching import LightGlueMatcher
 
     conf = {
@@ -354,7 +349,6 @@ def _run_stages(
             groupwise.run(
                 schedule,
                 names,
-                groups,
                 cache.__getitem__,
                 make_comatcher(config),
                 lightglue,

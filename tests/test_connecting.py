@@ -9,7 +9,7 @@ from groupmatch.connecting import connect_group, run
 from groupmatch.features import extract
 from groupmatch.io import read_features, read_matches
 from groupmatch.matching import NearestNeighborMatcher
-from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints
+from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints_from_gt
 from groupmatch.tracks import read_tracks
 
 
@@ -17,23 +17,12 @@ def track_precision(names, feats, track_ids, gt, px=3.0):
     """Fraction of observation pairs in one track that truly correspond within ``px``."""
     good = total = 0
     for i, j in itertools.permutations(range(len(names)), 2):
-        a, b = gt[names[i]], gt[names[j]]
         shared = np.intersect1d(track_ids[i][track_ids[i] > -1], track_ids[j][track_ids[j] > -1])
         if len(shared) == 0:
             continue
         u = np.array([np.flatnonzero(track_ids[i] == t)[0] for t in shared])
         v = np.array([np.flatnonzero(track_ids[j] == t)[0] for t in shared])
-        uv, visible = project_keypoints(
-            feats[i]["keypoints"][u],
-            a["depth"](),
-            a["K"],
-            a["R"],
-            a["t"],
-            b["K"],
-            b["R"],
-            b["t"],
-            b["depth"](),
-        )
+        uv, visible = project_keypoints_from_gt(gt, names[i], names[j], feats[i]["keypoints"][u])
         err = np.linalg.norm(uv - feats[j]["keypoints"][v], axis=1)
         good += int(((err < px) & visible).sum())
         total += len(shared)

@@ -334,22 +334,24 @@ def true_matches_from_gt(
     gt: dict[str, dict], name_i: str, name_j: str, kpts_i: np.ndarray, kpts_j: np.ndarray, **kwargs
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`true_matches` for two images of a :func:`load_ground_truth` dict."""
+    depth_i, cam_i, cam_j, depth_j = _pair_geometry(gt, name_i, name_j)
+    return true_matches(kpts_i, kpts_j, depth_i, *cam_i, *cam_j, depth_j, **kwargs)
+
+
+def project_keypoints_from_gt(
+    gt: dict[str, dict], name_i: str, name_j: str, kpts_i: np.ndarray, **kwargs
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`project_keypoints` for two images of a :func:`load_ground_truth` dict."""
+    depth_i, cam_i, cam_j, depth_j = _pair_geometry(gt, name_i, name_j)
+    return project_keypoints(kpts_i, depth_i, *cam_i, *cam_j, depth_j, **kwargs)
+
+
+def _pair_geometry(gt: dict[str, dict], name_i: str, name_j: str):
+    """Depth of i, (K, R, t) of i and of j, depth of j, as the functions above take them."""
     a, b = gt[name_i], gt[name_j]
     if a["depth"] is None or b["depth"] is None:
         raise GroupmatchError(f"No depth maps for {name_i} / {name_j}: true matches need depth.")
-    return true_matches(
-        kpts_i,
-        kpts_j,
-        a["depth"](),
-        a["K"],
-        a["R"],
-        a["t"],
-        b["K"],
-        b["R"],
-        b["t"],
-        b["depth"](),
-        **kwargs,
-    )
+    return a["depth"](), (a["K"], a["R"], a["t"]), (b["K"], b["R"], b["t"]), b["depth"]()
 
 
 def overlap_matrix(
