@@ -48,7 +48,10 @@ def read_image(path: Path | str, grayscale: bool = False) -> np.ndarray:
     except OSError as exc:
         raise GroupmatchError(f"cannot read {path}: {exc.strerror}") from None
     flags = cv2.IMREAD_ANYDEPTH | (cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
-    image = cv2.imdecode(data, flags) if data.size else None
+    try:
+        image = cv2.imdecode(data, flags) if data.size else None
+    except cv2.error:  # e.g. a header claiming a size beyond OpenCV's limits
+        image = None
     if image is None:
         raise GroupmatchError(f"cannot decode {path}: not an image or corrupt; remove or replace")
     if image.dtype == np.uint16:

@@ -1,8 +1,10 @@
 """Fuzzing the two readers of user files: images and configs. Every input either reads or gives
-a GroupmatchError (the documented one-line error); nothing else escapes. Bounded in time."""
+a GroupmatchError (the documented one-line error); nothing else escapes. A fixed number of
+seeded inputs, so every machine runs the same cases."""
 
 import random
-import time
+import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -12,7 +14,8 @@ from groupmatch.config import load_config
 from groupmatch.errors import GroupmatchError
 from groupmatch.images import read_image
 
-BUDGET_S = 8.0
+N_IMAGES = 3000
+N_CONFIGS = 1500
 
 
 def _seed_images() -> list[bytes]:
@@ -42,8 +45,7 @@ def test_image_reader_on_random_and_mutated_bytes(tmp_path):
     seeds = _seed_images()
     path = tmp_path / "fuzz.png"
     outcomes = {"read": 0, "error": 0}
-    start, n = time.monotonic(), 0
-    while time.monotonic() - start < BUDGET_S or n < 50:
+    for n in range(N_IMAGES):
         if n % 5 == 0:
             data = bytes(rnd.randrange(256) for _ in range(rnd.randint(0, 2000)))
         else:
@@ -57,7 +59,6 @@ def test_image_reader_on_random_and_mutated_bytes(tmp_path):
         else:
             assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
             outcomes["read"] += 1
-        n += 1
     assert outcomes["error"] > 0 and outcomes["read"] > 0, outcomes
 
 
@@ -70,11 +71,27 @@ YAML_PIECES = [
 ]
 
 
+def _png_with_size(width: int, height: int) -> bytes:
+    """A small valid PNG whose header then claims width x height (CRC fixed, pixels not)."""
+    data = bytearray(cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
+    data[16:24] = struct.pack(">II", width, height)
+    data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])))
+    return bytes(data)
+
+
+@pytest.mark.parametrize("size", [(100, 2**31 - 1), (2**31 - 1, 100), (1 << 16, 1 << 16)])
+def test_image_header_claiming_a_huge_size_is_a_clear_error(tmp_path, size):
+    path = tmp_path / "huge.png"
+    path.write_bytes(_png_with_size(*size))
+    with pytest.raises(GroupmatchError, match="cannot decode .*huge.png"):
+        read_image(path)
+
+
 def test_config_loader_on_random_documents(tmp_path):
     rnd = random.Random(1)
     path = tmp_path / "c.yaml"
-    start, n, loaded = time.monotonic(), 0, 0
-    while time.monotonic() - start < BUDGET_S or n < 100:
+    loaded = 0
+    for _ in range(N_CONFIGS):
         lines = [rnd.choice(YAML_PIECES) for _ in range(rnd.randint(0, 8))]
         text = "\n".join(lines)
         if rnd.random() < 0.2:
@@ -85,7 +102,6 @@ def test_config_loader_on_random_documents(tmp_path):
             loaded += 1
         except GroupmatchError as exc:
             assert "\n" not in str(exc)
-        n += 1
     assert loaded > 0
 
 
