@@ -9,7 +9,8 @@ registered images, 3D points, mean track length, rotation error, AUC@5/10 and wa
 
 Methods: ``colmap`` (pycolmap extract_features + match_exhaustive + incremental_mapping) and
 ``FEATURES+MATCHER`` for groupmatch (e.g. ``sift+nn``, ``disk+nn``, ``disk+lightglue``,
-``disk+comatcher``). All runs use the same known camera and seed.
+``disk+comatcher``), with ``@NORM`` for the grouping's score norm (``disk+comatcher@degree``;
+default ``group``). All runs use the same known camera and seed.
 """
 
 from __future__ import annotations
@@ -100,6 +101,7 @@ def run_groupmatch(
     features_from: Path | None,
 ) -> dict:
     features, matcher = method.split("+")
+    matcher, _, score_norm = matcher.partition("@")
     model, params = known_camera(gt)
     config = load_config(
         None,
@@ -107,6 +109,7 @@ def run_groupmatch(
             "features": {"type": features, "resize_max": max_side, "max_keypoints": max_keypoints},
             "matcher": {"type": matcher},
             "camera": {"model": model, "params": params},
+            "grouping": {"score_norm": score_norm or "group"},
         },
     )
     shutil.rmtree(out, ignore_errors=True)
@@ -120,6 +123,7 @@ def run_groupmatch(
         "model": out / "sparse" / "0",
         "timings": summary["timings"],
         "pairs": summary["pairs"],
+        "groups": summary.get("groups"),
         # connecting matches the intra-group pairs, matching the others: both are matching time
         "ms_per_pair": 1000
         * (summary["timings"].get("matching", 0) + summary["timings"].get("connecting", 0))
@@ -156,7 +160,7 @@ def main() -> None:
             for old in sorted((args.work / "runs" / scene).glob("*_*/features.h5")):
                 features_of.setdefault(old.parent.name.split("_")[0], old)
         for method in args.methods:
-            out = args.work / "runs" / scene / method.replace("+", "_")
+            out = args.work / "runs" / scene / method.replace("+", "_").replace("@", "-")
             start = time.perf_counter()
             if method == "colmap":
                 result = run_colmap(images, gt, out, args.max_side)
@@ -178,8 +182,9 @@ def main() -> None:
             row = {"scene": scene, "method": method, "wall": wall, **metrics, **result}
             row["model"] = str(row["model"])
             rows.append(row)
+            label = method + (f" ({result['groups']} groups)" if result.get("groups") else "")
             print(
-                f"| {scene} | {method} | {metrics['registered']}/{metrics['total']} "
+                f"| {scene} | {label} | {metrics['registered']}/{metrics['total']} "
                 f"| {metrics['num_points3D']} | {metrics['mean_track_length']:.2f} "
                 f"| {metrics['rot_err_median_deg']:.3f} | {metrics['auc5']:.1f} "
                 f"| {metrics['auc10']:.1f} | {result.get('ms_per_pair', float('nan')):.0f} "

@@ -66,6 +66,12 @@ FEATURES = click.Choice(["disk", "sift"])
 @click.option("--camera-model", help="COLMAP camera model of one known, shared camera.")
 @click.option("--camera-params", help='Its parameters in COLMAP\'s order, e.g. "f,cx,cy".')
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]))
+@click.option(
+    "--executor",
+    type=click.Choice(["local", "ray"]),
+    help="Run features, overlap and matching in this process (default) or as Ray tasks.",
+)
+@click.option("--ray-address", help="A running Ray cluster (e.g. ray://head:10001, auto).")
 @click.option("--seed", type=int)
 @click.option("--overwrite", is_flag=True, help="Replace groupmatch's files in OUT and start over.")
 @click.option(
@@ -90,6 +96,8 @@ def reconstruct(
     camera_model,
     camera_params,
     device,
+    executor,
+    ray_address,
     seed,
     overwrite,
     quiet,
@@ -122,6 +130,8 @@ def reconstruct(
             camera__model=camera_model,
             camera__params=camera_params,
             device=device,
+            executor__type="ray" if ray_address and not executor else executor,
+            executor__address=ray_address,
             seed=seed,
         ),
     )

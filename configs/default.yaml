@@ -20,5 +20,10 @@ verification:
   max_error: 4.0
 mapping:
   mapper: incremental
+  num_threads: 1  # 1: reproducible models; -1: every core (faster, varies slightly)
+executor:
+  type: local  # local | ray (features, overlap and matching as Ray tasks)
+  address: null  # a running Ray cluster; null starts a local instance
+  num_cpus: null
 seed: 0
 device: auto

@@ -64,6 +64,14 @@ class VerificationConfig:
 @dataclass
 class MappingConfig:
     mapper: str = "incremental"  # incremental | global
+    num_threads: int = 1  # 1: reproducible models; -1: every core (faster, varies slightly)
+
+
+@dataclass
+class ExecutorConfig:
+    type: str = "local"  # local | ray: where features, overlap and matching run
+    address: str | None = None  # a running Ray cluster (e.g. ray://head:10001); null: start one
+    num_cpus: int | None = None  # CPUs of a Ray instance started here (null: all)
 
 
 @dataclass
@@ -75,6 +83,7 @@ class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     image_list: str | None = None  # a file of image names (one a line) to use, not all
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
@@ -90,6 +99,7 @@ CHOICES = {
     ("matcher", "type"): ("comatcher", "lightglue", "nn"),
     ("mapping", "mapper"): ("incremental", "global"),
     ("device",): ("auto", "cpu", "cuda"),
+    ("executor", "type"): ("local", "ray"),
 }
 
 
@@ -164,6 +174,10 @@ def validate(config: Config, source: str) -> Config:
     need(ratio is None or 0 < ratio <= 1, "matcher.ratio_test", "in (0, 1] (or null)")
     need(config.verification.max_error > 0, "verification.max_error", "positive")
     need(config.pairs.mode != "file" or bool(config.pairs.file), "pairs.file", "set for mode file")
+    threads = config.mapping.num_threads
+    need(threads == -1 or threads >= 1, "mapping.num_threads", "-1 (every core) or at least 1")
+    cpus = config.executor.num_cpus
+    need(cpus is None or cpus >= 1, "executor.num_cpus", "at least 1 (or null)")
     return config
 
 

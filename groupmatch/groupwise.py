@@ -9,11 +9,13 @@ stored already are skipped, so an interrupted run resumes.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from .executor import LocalExecutor, identity
 from .io import atomic_h5, list_pairs_in_matches, names_to_pair, write_matches
 from .matching import match_pairs
 from .schedule import Schedule
@@ -26,6 +28,12 @@ def _stored(done: set[str], a: str, b: str) -> bool:
     return names_to_pair(a, b) in done or names_to_pair(b, a) in done
 
 
+def _match_pass(comatcher, item: tuple[dict, list[dict], list[np.ndarray]]) -> list:
+    from .models.comatcher import match_group_matches0
+
+    return match_group_matches0(comatcher, *item)
+
+
 def run(
     schedule: Schedule,
     names: Sequence[str],
@@ -36,10 +44,10 @@ def run(
     tracks_path: Path,
     matches_path: Path,
     progress: bool = True,
+    executor=None,
 ) -> dict:
-    """Run the cross-group part of ``schedule`` (indices into ``names``); returns counts."""
-    from .models.comatcher import match_group_matches0
-
+    """Run the cross-group part of ``schedule`` (indices into ``names``), the passes and the
+    pairwise rest on ``executor`` (default: this process); returns counts."""
     done = list_pairs_in_matches(matches_path)
     todo = [
         p
@@ -54,20 +62,29 @@ def run(
             track_cache[group] = dict(zip(members, ids, strict=True))
         return [track_cache[group][s] for s in sources]
 
+    def pass_inputs():
+        for p in todo:
+            sources = [names[s] for s in p.sources]
+            yield read(names[p.target]), [read(s) for s in sources], source_tracks(p.group, sources)
+
+    executor = executor or LocalExecutor()
+    results = executor.map(_match_pass, pass_inputs(), setup=partial(identity, comatcher))
     bar = tqdm(total=len(todo), desc="groupwise", unit="pass", disable=not progress)
     for start in range(0, len(todo), CHUNK):
         with atomic_h5(matches_path) as fd:
             for p in todo[start : start + CHUNK]:
-                sources = [names[s] for s in p.sources]
                 target = names[p.target]
-                source_feats = [read(s) for s in sources]
-                results = match_group_matches0(
-                    comatcher, read(target), source_feats, source_tracks(p.group, sources)
-                )
-                for s, (m0, s0) in zip(sources, results, strict=True):
-                    write_matches(fd, s, target, m0, s0)
+                for s, (m0, s0) in zip(p.sources, next(results), strict=True):
+                    write_matches(fd, names[s], target, m0, s0)
                 bar.update()
     bar.close()
     pairwise = [(names[a], names[b]) for a, b in schedule.pairwise]
-    match_pairs(pairwise_matcher, features_path, pairwise, matches_path, progress=progress)
+    match_pairs(
+        pairwise_matcher,
+        features_path,
+        pairwise,
+        matches_path,
+        progress=progress,
+        executor=executor,
+    )
     return {"passes": len(schedule.passes), "passes_run": len(todo), "pairwise": len(pairwise)}

@@ -36,20 +36,25 @@ def list_images(image_dir: Path | str) -> list[str]:
     return names
 
 
-def read_image(path: Path | str, grayscale: bool = False) -> np.ndarray:
-    """Read an image as uint8 RGB (H, W, 3) or grayscale (H, W), EXIF orientation applied.
-
-    16-bit images are scaled to 8 bits, alpha is dropped, palettes are expanded. Raises
-    GroupmatchError (naming the file) if it cannot be decoded.
-    """
-    path = Path(path)
+def read_image_bytes(path: Path | str) -> bytes:
+    """The bytes of an image file (GroupmatchError naming the file if it cannot be read)."""
     try:
-        data = np.fromfile(path, dtype=np.uint8)  # handles non-ASCII paths, unlike cv2.imread
+        return Path(path).read_bytes()
     except OSError as exc:
         raise GroupmatchError(f"cannot read {path}: {exc.strerror}") from None
+
+
+def decode_image(data: bytes, path: Path | str, grayscale: bool = False) -> np.ndarray:
+    """Decode an image file's bytes as uint8 RGB (H, W, 3) or grayscale (H, W), EXIF
+    orientation applied; ``path`` names the file in errors.
+
+    16-bit images are scaled to 8 bits, alpha is dropped, palettes are expanded. Raises
+    GroupmatchError (naming the file) if it cannot be decoded or is too small.
+    """
+    buffer = np.frombuffer(data, dtype=np.uint8)
     flags = cv2.IMREAD_ANYDEPTH | (cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
     try:
-        image = cv2.imdecode(data, flags) if data.size else None
+        image = cv2.imdecode(buffer, flags) if buffer.size else None
     except cv2.error:  # e.g. a header claiming a size beyond OpenCV's limits
         image = None
     if image is None:
@@ -66,6 +71,11 @@ def read_image(path: Path | str, grayscale: bool = False) -> np.ndarray:
             f"(at least {MIN_SIDE} px a side): skipped; remove it or use a larger copy"
         )
     return image
+
+
+def read_image(path: Path | str, grayscale: bool = False) -> np.ndarray:
+    """Read an image file: :func:`decode_image` of its bytes."""
+    return decode_image(read_image_bytes(path), path, grayscale)
 
 
 def find_duplicates(image_dir: Path | str, names: list[str]) -> dict[str, str]:

@@ -16,9 +16,13 @@ pycolmap.logging.minloglevel = 2
 
 
 def mapper_options(
-    num_images: int, seed: int = 0, fix_intrinsics: bool = False, num_threads: int = -1
+    num_images: int, seed: int = 0, fix_intrinsics: bool = False, num_threads: int = 1
 ) -> pycolmap.IncrementalPipelineOptions:
-    """Seeded options; small collections may form models of fewer than COLMAP's 10 images."""
+    """Seeded options; small collections may form models of fewer than COLMAP's 10 images.
+
+    One thread by default: COLMAP's mapper gives slightly different models from run to run with
+    several (the same database, 366 or 367 points); ``num_threads=-1`` uses every core.
+    """
     opts = pycolmap.IncrementalPipelineOptions()
     opts.random_seed = seed
     opts.num_threads = num_threads
@@ -33,10 +37,14 @@ def mapper_options(
     return opts
 
 
-def global_options(num_images: int, seed: int = 0) -> pycolmap.GlobalPipelineOptions:
+def global_options(
+    num_images: int, seed: int = 0, num_threads: int = 1
+) -> pycolmap.GlobalPipelineOptions:
     opts = pycolmap.GlobalPipelineOptions()
     opts.random_seed = seed
     opts.mapper.random_seed = seed
+    opts.num_threads = num_threads
+    opts.mapper.num_threads = num_threads
     opts.min_model_size = max(2, min(3, num_images))
     return opts
 
@@ -52,20 +60,22 @@ def reconstruct(
     seed: int = 0,
     fix_intrinsics: bool = False,
     mapper: str = "incremental",
+    num_threads: int = 1,
 ) -> list[pycolmap.Reconstruction]:
     """Run the mapper and write the models, largest first, to ``sparse_dir/<k>`` (binary).
 
     ``incremental`` is COLMAP's mapper; ``global`` is GLOMAP's (pycolmap.global_mapping), faster
-    on large collections. A known camera stays fixed in the incremental mapper.
+    on large collections. A known camera stays fixed in the incremental mapper. ``num_threads``
+    1 makes runs reproducible (see :func:`mapper_options`), -1 uses every core.
     """
     tmp = sparse_dir.with_name(sparse_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     if mapper == "global":
-        opts = global_options(num_images, seed)
+        opts = global_options(num_images, seed, num_threads)
         models = pycolmap.global_mapping(database_path, image_dir, tmp / "raw", opts)
     else:
-        opts = mapper_options(num_images, seed, fix_intrinsics)
+        opts = mapper_options(num_images, seed, fix_intrinsics, num_threads)
         models = pycolmap.incremental_mapping(database_path, image_dir, tmp / "raw", opts)
     ranked = sorted(models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
     for k, rec in enumerate(ranked):

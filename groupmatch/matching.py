@@ -4,12 +4,14 @@ writes ``matches.h5`` for any pairwise matcher (``nn`` or ``lightglue``)."""
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from .executor import LocalExecutor, identity
 from .io import atomic_h5, list_pairs_in_matches, names_to_pair, read_features, write_matches
 
 CHUNK = 64  # pairs per atomic commit of matches.h5
@@ -108,6 +110,10 @@ class FeatureCache:
         self.cache = {k: v for k, v in self.cache.items() if k in names}
 
 
+def _match_batch(matcher, batch: list[tuple[dict, dict]]) -> list[tuple[np.ndarray, np.ndarray]]:
+    return matcher(batch)
+
+
 def match_pairs(
     matcher: Callable[[list[tuple[dict, dict]]], list[tuple[np.ndarray, np.ndarray]]],
     features_path: Path,
@@ -116,27 +122,37 @@ def match_pairs(
     batch_size: int = 16,
     progress: bool = True,
     desc: str = "matching",
+    executor=None,
 ) -> Path:
-    """Match the pairs not yet in ``matches_path`` with a pairwise ``matcher``."""
+    """Match the pairs not yet in ``matches_path`` with a pairwise ``matcher``, batches on
+    ``executor`` (default: this process; the matcher is sent to the workers)."""
     # Chunks are cut from the whole pair list, not from what is left to do, so a resumed run
     # batches every pair with the same neighbours as an uninterrupted one (batch composition
     # changes the results of adaptive LightGlue), and a chunk is committed whole or not at all.
     done = list_pairs_in_matches(matches_path)
     chunks = [pairs[i : i + CHUNK] for i in range(0, len(pairs), CHUNK)]
     todo = [
-        c
+        [c[b : b + batch_size] for b in range(0, len(c), batch_size)]
         for c in chunks
         if not all(names_to_pair(a, b) in done or names_to_pair(b, a) in done for a, b in c)
     ]
     cache = FeatureCache(Path(features_path))
-    bar = tqdm(total=sum(map(len, todo)), desc=desc, unit="pair", disable=not progress)
+
+    def batches():
+        for chunk in todo:
+            cache.keep_only({n for sub in chunk for p in sub for n in p})
+            for sub in chunk:
+                yield [(cache[a], cache[c]) for a, c in sub]
+
+    executor = executor or LocalExecutor()
+    results = executor.map(_match_batch, batches(), setup=partial(identity, matcher))
+    bar = tqdm(
+        total=sum(len(p) for c in todo for p in c), desc=desc, unit="pair", disable=not progress
+    )
     for chunk in todo:
-        cache.keep_only({n for p in chunk for n in p})
         with atomic_h5(matches_path) as fd:
-            for b in range(0, len(chunk), batch_size):
-                sub = chunk[b : b + batch_size]
-                results = matcher([(cache[a], cache[c]) for a, c in sub])
-                for (a, c), (m0, s0) in zip(sub, results, strict=True):
+            for sub in chunk:
+                for (a, c), (m0, s0) in zip(sub, next(results), strict=True):
                     write_matches(fd, a, c, m0, s0)
                 bar.update(len(sub))
     bar.close()

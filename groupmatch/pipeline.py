@@ -10,6 +10,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 import time
 from contextlib import contextmanager
 from dataclasses import replace
@@ -48,7 +49,7 @@ OUTPUT_FILES = (
     "log.txt",
 )
 # settings that do not change any output, so a rerun may change them and still resume
-RESUMABLE_KEYS = {"device"}
+RESUMABLE_KEYS = {"device", "executor.type", "executor.address", "executor.num_cpus"}
 
 
 def _remove(path: Path) -> None:
@@ -111,6 +112,58 @@ def log_to_file(path: Path):
         handler.close()
 
 
+def _stderr_is_fd2() -> bool:
+    try:
+        return sys.stderr is not None and sys.stderr.fileno() == 2
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation is both
+        return False
+
+
+@contextmanager
+def native_log_to_file(path: Path):
+    """Send what native libraries write to the process's stderr (pycolmap's glog, at INFO, and
+    OpenCV's warnings) to ``path`` for the duration. Python's own stderr (progress bars, the
+    console messages) stays on the terminal, through a copy of the original descriptor."""
+    import pycolmap
+
+    sys.stderr and sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr at all: nothing to capture
+        yield
+        return
+    swap = _stderr_is_fd2()
+    old_stderr, console, handlers = sys.stderr, None, []
+    if swap:
+        console = os.fdopen(os.dup(saved), "w", buffering=1, errors="replace")
+        handlers = [
+            h
+            for h in logger.handlers + logging.getLogger().handlers
+            if type(h) is logging.StreamHandler and h.stream is old_stderr
+        ]
+    log_fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    old_level = pycolmap.logging.minloglevel
+    os.dup2(log_fd, 2)
+    os.close(log_fd)
+    if swap:
+        sys.stderr = console
+        for h in handlers:
+            h.setStream(console)
+    pycolmap.logging.minloglevel = 0
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old_level
+        if swap:
+            console.flush()
+            sys.stderr = old_stderr
+            for h in handlers:
+                h.setStream(old_stderr)
+            console.close()
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 @contextmanager
 def timed(timings: dict, stage: str):
     start = time.perf_counter()
@@ -164,7 +217,9 @@ def _write_summary(out_dir: Path, summary: dict) -> dict:
     return summary
 
 
-def stage_overlap(features_path: Path, out_dir: Path, config: Config) -> list[tuple[str, str]]:
+def stage_overlap(
+    features_path: Path, out_dir: Path, config: Config, executor=None
+) -> list[tuple[str, str]]:
     """overlap.npy, images.txt and pairs.txt; returns the pairs to match."""
     from .retrieval import exhaustive_pairs
     from .retrieval import run as run_retrieval
@@ -173,6 +228,7 @@ def stage_overlap(features_path: Path, out_dir: Path, config: Config) -> list[tu
         features_path,
         out_dir,
         {"min_overlap": config.pairs.min_overlap, "top_k": config.pairs.top_k, "seed": config.seed},
+        executor=executor,
     )
     names = paths["images"].read_text(encoding="utf-8").splitlines()
     if config.pairs.mode == "exhaustive":
@@ -279,9 +335,10 @@ def reconstruct(
     if config.mapping.mapper not in MAPPERS:
         raise GroupmatchError(f"unknown mapper {config.mapping.mapper!r}: use {', '.join(MAPPERS)}")
     prepare_output(image_dir, out_dir, config, overwrite)
-    with log_to_file(out_dir / "log.txt"):
+    with log_to_file(out_dir / "log.txt"), native_log_to_file(out_dir / "log.txt"):
         logger.debug("reconstruct %s -> %s: %s", image_dir, out_dir, config.to_dict())
         return _run_stages(image_dir, out_dir, config, names, known_camera, progress)
+
 
 
 def _run_stages(
@@ -295,6 +352,25 @@ def _run_stages(
     summary_path = out_dir / "summary.json"
     if summary_path.exists() and (out_dir / "sparse").is_dir():
         return json.loads(summary_path.read_text())
+    from .executor import make_executor
+
+    e = config.executor
+    with make_executor(e.type, e.address, e.num_cpus) as executor:
+        return _run_stages_on(
+            image_dir, out_dir, config, names, known_camera, progress, executor, summary_path
+        )
+
+
+def _run_stages_on(
+    image_dir: Path,
+    out_dir: Path,
+    config: Config,
+    names: list[str],
+    known_camera,
+    progress: bool,
+    executor,
+    summary_path: Path,
+) -> dict:
     timings: dict[str, float] = {}
     counts: dict[str, int] = {}
 
@@ -306,6 +382,7 @@ def _run_stages(
             names,
             device=config.device,
             progress=progress,
+            executor=executor,
         )
     if len(names) < 2:
         raise GroupmatchError(
@@ -315,7 +392,7 @@ def _run_stages(
     _sync_image_list(out_dir, image_dir, names)
 
     with timed(timings, "overlap"):
-        pairs = stage_overlap(features_path, out_dir, config)
+        pairs = stage_overlap(features_path, out_dir, config, executor)
     matches_path = out_dir / "matches.h5"
     cache = FeatureCache(features_path)
 
@@ -356,6 +433,7 @@ def _run_stages(
                 out_dir / "tracks.h5",
                 matches_path,
                 progress=progress,
+                executor=executor,
             )
         cache.keep_only(set())
         # connecting matched every member pair of a group, co-visible or not
@@ -372,6 +450,7 @@ def _run_stages(
                 matches_path,
                 batch_size=config.matcher.batch_size,
                 progress=progress,
+                executor=executor,
             )
         matched = pairs
 
@@ -400,6 +479,7 @@ def _run_stages(
             seed=config.seed,
             fix_intrinsics=known_camera is not None,
             mapper=config.mapping.mapper,
+            num_threads=config.mapping.num_threads,
         )
 
     summary = model_stats(models[0] if models else None, len(names))

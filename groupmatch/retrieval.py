@@ -30,12 +30,14 @@ from __future__ import annotations
 
 import json
 import os
+from functools import partial
 from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.sparse import csr_matrix
 
+from .executor import LocalExecutor, identity
 from .io import list_feature_names, read_features, write_pairs
 
 default_conf = {
@@ -331,26 +333,37 @@ def check_pair(feats0: dict, feats1: dict, conf: dict) -> tuple[int, float, floa
     return verify(matches, feats0, feats1, conf)
 
 
+def _check_batch(feats_and_conf: tuple[list[dict], dict], item: tuple[int, list[int]]) -> list:
+    """The checks of image i against the images of one batch, with one similarity product."""
+    feats, conf = feats_and_conf
+    i, batch = item
+    sim = feats[i]["descriptors"] @ np.concatenate([feats[j]["descriptors"] for j in batch]).T
+    bounds = np.cumsum([0] + [len(feats[j]["descriptors"]) for j in batch])
+    return [
+        verify(_mutual_from_sim(sim[:, lo:hi], conf["ratio_test"]), feats[i], feats[j], conf)
+        for j, lo, hi in zip(batch, bounds[:-1], bounds[1:], strict=True)
+    ]
+
+
 def check_pairs(
-    feats: list[dict], pairs: list[tuple[int, int]], conf: dict
+    feats: list[dict], pairs: list[tuple[int, int]], conf: dict, executor=None
 ) -> list[tuple[int, float, float, np.ndarray]]:
     """:func:`check_pair` of each pair (i, j), with the similarities of image i to up to
-    ``check_batch`` images j in one product (small products are dominated by overhead)."""
+    ``check_batch`` images j in one product (small products are dominated by overhead); the
+    batches run on ``executor`` (default: this process)."""
     conf = _conf(conf)
     by_first: dict[int, list[int]] = {}
     for i, j in pairs:
         by_first.setdefault(i, []).append(j)
+    step = conf["check_batch"]
+    items = [
+        (i, nbrs[s : s + step]) for i, nbrs in by_first.items() for s in range(0, len(nbrs), step)
+    ]
+    executor = executor or LocalExecutor()
     results = {}
-    for i, nbrs in by_first.items():
-        for start in range(0, len(nbrs), conf["check_batch"]):
-            batch = nbrs[start : start + conf["check_batch"]]
-            sim = (
-                feats[i]["descriptors"] @ np.concatenate([feats[j]["descriptors"] for j in batch]).T
-            )
-            bounds = np.cumsum([0] + [len(feats[j]["descriptors"]) for j in batch])
-            for j, lo, hi in zip(batch, bounds[:-1], bounds[1:], strict=True):
-                matches = _mutual_from_sim(sim[:, lo:hi], conf["ratio_test"])
-                results[i, j] = verify(matches, feats[i], feats[j], conf)
+    checks = executor.map(_check_batch, items, setup=partial(identity, (feats, conf)))
+    for (i, batch), batch_results in zip(items, checks, strict=True):
+        results.update({(i, j): r for j, r in zip(batch, batch_results, strict=True)})
     return [results[p] for p in pairs]
 
 
@@ -439,12 +452,15 @@ def propagate(
     return out
 
 
-def estimate_overlap(features_path: Path, names: list[str], conf: dict | None = None) -> np.ndarray:
+def estimate_overlap(
+    features_path: Path, names: list[str], conf: dict | None = None, executor=None
+) -> np.ndarray:
     """(N, N) float32 in [0, 1]: O[i, j] estimates the fraction of image i visible in image j.
 
     Asymmetric; the diagonal is 1. Checked pairs get the estimate of their geometric check;
     with ``propagation_hops`` > 0, pairs linked through verified pairs get at least the
-    damped product along the best path (see :func:`propagate`); all others are 0.
+    damped product along the best path (see :func:`propagate`); all others are 0. The
+    geometric checks run on ``executor`` (default: this process).
     """
     conf = _conf(conf)
     features_path = Path(features_path)
@@ -457,7 +473,7 @@ def estimate_overlap(features_path: Path, names: list[str], conf: dict | None = 
     feats = [_check_features(features_path, name, conf["num_check_features"]) for name in names]
     src, dst, weight, rotation = [], [], [], []
     for (i, j), (num, cov_i, cov_j, rot) in zip(
-        pairs, check_pairs(feats, pairs, conf), strict=True
+        pairs, check_pairs(feats, pairs, conf, executor), strict=True
     ):
         o_ij, o_ji = overlap_from_check(num, cov_i, conf), overlap_from_check(num, cov_j, conf)
         if o_ij > 0 or o_ji > 0:
@@ -530,7 +546,11 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def run(
-    features_path: Path, out_dir: Path, conf: dict | None = None, overwrite: bool = False
+    features_path: Path,
+    out_dir: Path,
+    conf: dict | None = None,
+    overwrite: bool = False,
+    executor=None,
 ) -> dict[str, Path]:
     """Estimate the overlap of all images in ``features_path`` and write it to ``out_dir``.
 
@@ -555,7 +575,7 @@ def run(
         return paths
     out_dir.mkdir(parents=True, exist_ok=True)
     paths["stamp"].unlink(missing_ok=True)  # written last: a run cut short is redone
-    overlap = estimate_overlap(features_path, names, conf)
+    overlap = estimate_overlap(features_path, names, conf, executor)
     tmp = paths["overlap"].with_name("overlap.tmp.npy")
     np.save(tmp, overlap)
     os.replace(tmp, paths["overlap"])

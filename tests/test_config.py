@@ -82,6 +82,8 @@ def test_shipped_presets_load():
         ({"pairs": {"min_overlap": 1.5}}, "pairs.min_overlap must be in [0, 1]"),
         ({"pairs": {"mode": "file"}}, "pairs.file must be set for mode file"),
         ({"verification": {"max_error": 0}}, "verification.max_error must be positive"),
+        ({"mapping": {"num_threads": 0}}, "mapping.num_threads must be -1"),
+        ({"executor": {"num_cpus": 0}}, "executor.num_cpus must be at least 1"),
     ],
 )
 def test_out_of_range_values(overrides, message):

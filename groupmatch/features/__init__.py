@@ -8,13 +8,15 @@ and unreadable images are skipped with a warning.
 from __future__ import annotations
 
 import logging
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from ..errors import GroupmatchError
-from ..images import find_duplicates, list_images, read_image, resize_max
+from ..executor import LocalExecutor
+from ..images import decode_image, find_duplicates, list_images, read_image_bytes, resize_max
 from ..io import atomic_h5, list_feature_names, write_features
 
 logger = logging.getLogger("groupmatch")
@@ -51,6 +53,27 @@ def extract_image(extractor, image: np.ndarray, resize: int | None) -> dict[str,
     return feats
 
 
+def _extract_file(extractor, item: tuple[str, bytes | str, int | None]):
+    """One image's (path, bytes or read error, resize) -> ("ok", features) or ("skip", reason)."""
+    path, data, resize = item
+    if isinstance(data, str):
+        return "skip", data
+    try:
+        image = decode_image(data, path, grayscale=extractor.grayscale)
+    except GroupmatchError as exc:
+        return "skip", str(exc)
+    return "ok", extract_image(extractor, image, resize)
+
+
+def _read_items(image_dir: Path, names: list[str], resize: int | None):
+    for name in names:
+        path = image_dir / name
+        try:
+            yield str(path), read_image_bytes(path), resize
+        except GroupmatchError as exc:
+            yield str(path), str(exc), resize
+
+
 def extract(
     image_dir: Path,
     features_path: Path,
@@ -58,8 +81,10 @@ def extract(
     names: list[str] | None = None,
     device: str = "auto",
     progress: bool = True,
+    executor=None,
 ) -> tuple[Path, list[str], list[tuple[str, str]]]:
-    """Extract features of ``names`` (default: every image below ``image_dir``).
+    """Extract features of ``names`` (default: every image below ``image_dir``), on
+    ``executor`` (default: this process; see :mod:`groupmatch.executor`).
 
     Returns the features file, the names now in it (of those asked for) and the skipped
     (name, reason) pairs.
@@ -74,19 +99,21 @@ def extract(
     done = set(list_feature_names(features_path))
     todo = [n for n in names if n not in done]
     if todo:
-        extractor = make_extractor(conf, device)
+        executor = executor or LocalExecutor()
+        results = executor.map(
+            _extract_file,
+            _read_items(image_dir, todo, conf.get("resize_max")),
+            setup=partial(make_extractor, conf, device),
+        )
         bar = tqdm(total=len(todo), desc="features", unit="img", disable=not progress)
         for start in range(0, len(todo), CHUNK):
             with atomic_h5(features_path) as fd:
                 for name in todo[start : start + CHUNK]:
-                    try:
-                        image = read_image(image_dir / name, grayscale=extractor.grayscale)
-                    except GroupmatchError as exc:
-                        skipped.append((name, str(exc)))
+                    status, value = next(results)
+                    if status == "ok":
+                        write_features(fd, name, value)
                     else:
-                        write_features(
-                            fd, name, extract_image(extractor, image, conf.get("resize_max"))
-                        )
+                        skipped.append((name, value))
                     bar.update()
         bar.close()
     if skipped:
