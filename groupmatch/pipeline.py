@@ -337,8 +337,14 @@ def reconstruct(
     prepare_output(image_dir, out_dir, config, overwrite)
     with log_to_file(out_dir / "log.txt"), native_log_to_file(out_dir / "log.txt"):
         logger.debug("reconstruct %s -> %s: %s", image_dir, out_dir, config.to_dict())
-        return _run_stages(image_dir, out_dir, config, names, known_camera, progress)
+        summary_path = out_dir / "summary.json"
+        if summary_path.exists() and (out_dir / "sparse").is_dir():
+            return json.loads(summary_path.read_text())
+        from .executor import make_executor
 
+        e = config.executor
+        with make_executor(e.type, e.address, e.num_cpus) as executor:
+            return _run_stages(image_dir, out_dir, config, names, known_camera, progress, executor)
 
 
 def _run_stages(
@@ -348,29 +354,12 @@ def _run_stages(
     names: list[str],
     known_camera,
     progress: bool,
-) -> dict:
-    summary_path = out_dir / "summary.json"
-    if summary_path.exists() and (out_dir / "sparse").is_dir():
-        return json.loads(summary_path.read_text())
-    from .executor import make_executor
-
-    e = config.executor
-    with make_executor(e.type, e.address, e.num_cpus) as executor:
-        return _run_stages_on(
-            image_dir, out_dir, config, names, known_camera, progress, executor, summary_path
-        )
-
-
-def _run_stages_on(
-    image_dir: Path,
-    out_dir: Path,
-    config: Config,
-    names: list[str],
-    known_camera,
-    progress: bool,
     executor,
-    summary_path: Path,
 ) -> dict:
+    if executor.name == "ray" and config.device != "cpu":
+        # Ray tasks ask for no GPU, and the matchers are sent to them as they are built
+        logger.info("--executor ray: models run on the CPU")
+        config = replace(config, device="cpu")
     timings: dict[str, float] = {}
     counts: dict[str, int] = {}
 
