@@ -44,6 +44,16 @@ def test_synthetic_scene(synth_scene, tmp_path, method):
     assert "features.max_keypoints differ" in result.output
 
 
+def test_global_mapper(synth_scene, tmp_path):
+    out = tmp_path / "out"
+    args = ["reconstruct", synth_scene / "images", out, "--features", "sift", "--matcher", "nn"]
+    cli(*args, "--mapper", "global", "--max-keypoints", 1024, "--quiet")
+    metrics = evaluate(out / "sparse" / "0", synth_scene / "gt")
+    assert metrics["registered"] >= 19
+    assert metrics["rot_err_median_deg"] < 0.5
+    assert "global_mapper.cc" in (out / "log.txt").read_text()  # GLOMAP's own log, captured
+
+
 def test_fountain_with_true_intrinsics(fountain, tmp_path):
     gt = pycolmap.Reconstruction(str(fountain / "gt"))
     cam = next(iter(gt.cameras.values()))
