@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import time
 from pathlib import Path
@@ -112,12 +113,16 @@ def run_groupmatch(
             "grouping": {"score_norm": score_norm or "group"},
         },
     )
+    reuse = features_from is not None and features_from.exists()
+    if reuse:  # kept aside first: they may be this method's own earlier run
+        kept = out.with_name(out.name + ".features.h5")
+        shutil.copyfile(features_from, kept)
     shutil.rmtree(out, ignore_errors=True)
-    if features_from is not None and features_from.exists():
+    if reuse:
         # reuse the features of an earlier method: an OUT with this run's settings resumes
         out.mkdir(parents=True)
         save_config(config, out / "config.yaml")
-        shutil.copyfile(features_from, out / "features.h5")
+        os.replace(kept, out / "features.h5")
     summary = reconstruct(images, out, config, progress=False)
     return {
         "model": out / "sparse" / "0",

@@ -48,7 +48,10 @@ def test_unknown_executor_is_a_clear_error():
 
 @pytest.fixture(scope="module")
 def ray_instance():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    except Exception as exc:  # a sandbox without the shared memory or sockets Ray needs
+        pytest.skip(f"cannot start a local Ray instance here: {str(exc).splitlines()[0]}")
     # the workers cannot import this test module: send its functions by value
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     yield
