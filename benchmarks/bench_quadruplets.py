@@ -44,7 +44,7 @@ import pycolmap
 import torch
 
 from groupmatch.colmap_db import verify_pair
-from groupmatch.connecting import connect_group
+from groupmatch.connecting import DEFAULT_MIN_TRACK_SCORE, connect_group
 from groupmatch.evaluate import pose_auc, rotation_angle_deg, vector_angle_deg
 from groupmatch.features import extract_image
 from groupmatch.features.disk import DISK
@@ -246,7 +246,7 @@ def main() -> None:
                 ids, _ = connect_group(src_feats, pair_matcher, cams[1:])
                 return {f"t{k}": t for k, t in enumerate(ids)}
 
-            cached = cache.get(f"tracks-{kp}-{qkey}", compute_tracks)
+            cached = cache.get(f"tracks-s{DEFAULT_MIN_TRACK_SCORE}-{kp}-{qkey}", compute_tracks)
             tracks = [cached[f"t{k}"] for k in range(len(sources))]
             results = {}
             for key, model in lightglue.items():

@@ -16,6 +16,8 @@ grouping:
 matcher:
   type: comatcher
   filter_threshold: 0.1
+connecting:
+  min_track_score: 0.5  # verified matches scoring less do not join intra-group tracks
 verification:
   max_error: 4.0
 mapping:

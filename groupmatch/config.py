@@ -57,6 +57,11 @@ class CameraConfig:
 
 
 @dataclass
+class ConnectingConfig:
+    min_track_score: float = 0.5  # verified matches scoring less do not join intra-group tracks
+
+
+@dataclass
 class VerificationConfig:
     max_error: float = 4.0
 
@@ -80,6 +85,7 @@ class Config:
     pairs: PairsConfig = field(default_factory=PairsConfig)
     grouping: GroupingConfig = field(default_factory=GroupingConfig)
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
+    connecting: ConnectingConfig = field(default_factory=ConnectingConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
@@ -172,6 +178,8 @@ def validate(config: Config, source: str) -> Config:
     need(0 <= config.matcher.filter_threshold < 1, "matcher.filter_threshold", "in [0, 1)")
     ratio = config.matcher.ratio_test
     need(ratio is None or 0 < ratio <= 1, "matcher.ratio_test", "in (0, 1] (or null)")
+    score = config.connecting.min_track_score
+    need(0 <= score <= 1, "connecting.min_track_score", "in [0, 1]")
     need(config.verification.max_error > 0, "verification.max_error", "positive")
     need(config.pairs.mode != "file" or bool(config.pairs.file), "pairs.file", "set for mode file")
     threads = config.mapping.num_threads

@@ -14,10 +14,19 @@ import pycolmap
 from tqdm import tqdm
 
 from .colmap_db import verify_pair
+from .config import ConnectingConfig
 from .io import atomic_h5, names_to_pair, write_matches
 from .tracks import build_tracks, group_key, list_track_groups, write_tracks
 
 PairMatcher = Callable[[list[tuple[dict, dict]]], list[tuple[np.ndarray, np.ndarray]]]
+
+
+# Verified matches below this score (LightGlue's match probability) stay out of the tracks: on
+# synthetic groups of four (DISK 1024) track precision at 3 px is 0.942 / 0.927 with every
+# verified match and 0.967 / 0.957 from 0.5 up, for 4-5% fewer observation pairs and the same
+# mean track length. Wrong mates mislead Source Cross and the correlation; the matches still go
+# to matches.h5 and verification.
+DEFAULT_MIN_TRACK_SCORE = ConnectingConfig.min_track_score
 
 
 def default_camera(features: dict) -> pycolmap.Camera:
@@ -34,12 +43,14 @@ def connect_group(
     cameras: Sequence[pycolmap.Camera] | None = None,
     seed: int = 0,
     max_error: float = 4.0,
+    min_track_score: float = DEFAULT_MIN_TRACK_SCORE,
 ) -> tuple[list[np.ndarray], dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]]:
     """Tracks of one group from its members' features (``io.read_features`` dicts).
 
     Returns the track id of every keypoint of every member ((N_k,) int64, -1 for none) and, per
     member pair (i, j), i < j, the verified ``matches0`` (N_i,) and ``scores0`` (N_i,) (outliers
-    set to -1), ready for ``matches.h5``.
+    set to -1), ready for ``matches.h5``. Only verified matches scoring at least
+    ``min_track_score`` join tracks; all verified matches are returned.
     """
     cameras = cameras or [default_camera(f) for f in features]
     pairs = list(itertools.combinations(range(len(features)), 2))
@@ -62,8 +73,10 @@ def connect_group(
         keep0 = np.full(len(m0), -1, np.int64)
         keep0[good[:, 0]] = good[:, 1]
         verified[(i, j)] = (keep0, np.where(keep0 > -1, s0, 0).astype(np.float32))
-        inliers[(i, j)] = good
-        scores[(i, j)] = s0[good[:, 0]] if len(good) else np.zeros(0, np.float32)
+        good_scores = s0[good[:, 0]] if len(good) else np.zeros(0, np.float32)
+        confident = good_scores >= min_track_score
+        inliers[(i, j)] = good[confident]
+        scores[(i, j)] = good_scores[confident]
     track_ids = build_tracks([len(f["keypoints"]) for f in features], inliers, scores)
     return track_ids, verified
 
@@ -78,6 +91,7 @@ def run(
     seed: int = 0,
     max_error: float = 4.0,
     progress: bool = True,
+    min_track_score: float = DEFAULT_MIN_TRACK_SCORE,
 ) -> Path:
     """Connect every group of two or more images not yet in ``tracks_path``.
 
@@ -89,7 +103,7 @@ def run(
     for k, members in tqdm(todo, desc="connecting", unit="group", disable=not progress):
         feats = [read(n) for n in members]
         cams = [cameras[n] for n in members] if cameras else None
-        track_ids, verified = connect_group(feats, matcher, cams, seed, max_error)
+        track_ids, verified = connect_group(feats, matcher, cams, seed, max_error, min_track_score)
         with atomic_h5(matches_path) as fd:
             for (i, j), (m0, s0) in verified.items():
                 write_matches(fd, members[i], members[j], m0, s0)

@@ -406,6 +406,7 @@ def _run_stages(
                 seed=config.seed,
                 max_error=config.verification.max_error,
                 progress=progress,
+                min_track_score=config.connecting.min_track_score,
             )
         index = {n: i for i, n in enumerate(names)}
         schedule = make_schedule(

@@ -52,6 +52,26 @@ def test_tracks_are_precise_on_a_synthetic_group(synth_scene, group_features):
         assert len(real) == len(np.unique(real)), k
 
 
+@pytest.mark.parametrize("first", [4, 10])
+def test_lightglue_tracks_are_precise(synth_scene, tmp_path, first):
+    from groupmatch.matching import LightGlueMatcher
+
+    names = [f"{k:03d}.png" for k in range(first, first + 4)]
+    path = tmp_path / "features.h5"
+    extract(synth_scene / "images", path, {"type": "disk", "max_keypoints": 1024}, names)
+    feats = [read_features(path, n) for n in names]
+    matcher = LightGlueMatcher({}, device="cpu")
+    gt = load_ground_truth(synth_scene)
+    track_ids, verified = connect_group(feats, matcher)
+    precision, observed = track_precision(names, feats, track_ids, gt)
+    # measured: 0.967 (6138 pairs) and 0.957 (5878); with every verified match 0.942 and 0.927
+    assert observed > 5000 and precision >= 0.95
+    everything, _ = connect_group(feats, matcher, min_track_score=0.0)
+    assert track_precision(names, feats, everything, gt)[0] < precision
+    # the matches left out of tracks are still verified matches for matches.h5
+    assert sum((m0 > -1).sum() for m0, _ in verified.values()) > observed / 2
+
+
 def test_run_writes_tracks_and_verified_matches(group_features, tmp_path):
     names, feats, features_path = group_features
     groups = [names[:3], names[3:]]  # the group of one has nothing to connect
