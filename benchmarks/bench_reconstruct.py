@@ -32,12 +32,16 @@ from groupmatch.synthetic import synthesize
 
 ROOT = Path(__file__).resolve().parents[1]
 DATASETS = ROOT.parent / "shared" / "datasets"
-REAL_SCENES = ("fountain-P11", "Herz-Jesus-P8")
+REAL_SCENES = ("fountain-P11", "Herz-Jesus-P8", "templeRing")
 SYNTH_SCENES = {"synth-occluded": ("occluded", 30, 0), "synth-repetitive": ("repetitive", 30, 0)}
 
 
-def known_camera(gt_dir: Path) -> tuple[str, str]:
+def known_camera(gt_dir: Path) -> tuple[str | None, str | None]:
+    """The one camera of the ground truth as (model, params); (None, None) when it has several
+    (templeRing's two principal points): then every method estimates the intrinsics."""
     rec = pycolmap.Reconstruction(str(gt_dir))
+    if len(rec.cameras) != 1:
+        return None, None
     cam = next(iter(rec.cameras.values()))
     return cam.model.name, ",".join(f"{p:.6f}" for p in cam.params)
 
@@ -57,8 +61,9 @@ def run_colmap(images: Path, gt: Path, out: Path, max_side: int) -> dict:
     out.mkdir(parents=True)
     model, params = known_camera(gt)
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = model
-    reader.camera_params = params
+    if model is not None:
+        reader.camera_model = model
+        reader.camera_params = params
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = max_side
     timings = {}
@@ -66,7 +71,7 @@ def run_colmap(images: Path, gt: Path, out: Path, max_side: int) -> dict:
     pycolmap.extract_features(
         out / "database.db",
         images,
-        camera_mode=pycolmap.CameraMode.SINGLE,
+        camera_mode=pycolmap.CameraMode.SINGLE if model else pycolmap.CameraMode.AUTO,
         reader_options=reader,
         extraction_options=extraction,
     )
@@ -79,7 +84,10 @@ def run_colmap(images: Path, gt: Path, out: Path, max_side: int) -> dict:
     t = time.perf_counter()
     n = len(list(images.iterdir()))
     models = pycolmap.incremental_mapping(
-        out / "database.db", images, out / "sparse", mapper_options(n, 0, fix_intrinsics=True)
+        out / "database.db",
+        images,
+        out / "sparse",
+        mapper_options(n, 0, fix_intrinsics=model is not None),
     )
     timings["mapping"] = time.perf_counter() - t
     best = max(models, key=lambda k: models[k].num_reg_images())
