@@ -45,7 +45,7 @@ import torch
 
 from groupmatch.colmap_db import verify_pair
 from groupmatch.connecting import DEFAULT_MIN_TRACK_SCORE, connect_group
-from groupmatch.evaluate import pose_auc, rotation_angle_deg, vector_angle_deg
+from groupmatch.evaluate import pose_auc, pose_error_deg
 from groupmatch.features import extract_image
 from groupmatch.features.disk import DISK
 from groupmatch.images import read_image
@@ -110,12 +110,10 @@ def pose_error(tvg: pycolmap.TwoViewGeometry, g0: dict, g1: dict) -> float:
     """max(rotation, translation-direction) error in degrees of the source-to-target pose."""
     if len(tvg.inlier_matches) < 5:
         return np.inf
-    R_gt = g1["R"] @ g0["R"].T
-    t_gt = g1["t"] - R_gt @ g0["t"]
     pose = tvg.cam2_from_cam1
-    R = pose.rotation.matrix()
-    err_t = vector_angle_deg(np.asarray(pose.translation), t_gt)
-    return float(max(rotation_angle_deg(R.T @ R_gt), np.nan_to_num(err_t, nan=180.0)))
+    return pose_error_deg(
+        pose.rotation.matrix(), pose.translation, g0["R"], g0["t"], g1["R"], g1["t"]
+    )
 
 
 def fundamental(g0: dict, g1: dict) -> np.ndarray:

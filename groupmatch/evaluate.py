@@ -60,6 +60,23 @@ def pose_auc(errors: np.ndarray, thresholds=AUC_THRESHOLDS) -> list[float]:
     return aucs
 
 
+def pose_error_deg(
+    R_rel: np.ndarray,
+    t_rel: np.ndarray,
+    R0: np.ndarray,
+    t0: np.ndarray,
+    R1: np.ndarray,
+    t1: np.ndarray,
+) -> float:
+    """max(rotation, translation-direction) error in degrees of an estimated relative pose
+    (R_rel, t_rel: cam1_from_cam0) against the true cam_from_world poses of the two views."""
+    R_gt = R1 @ R0.T
+    t_gt = t1 - R_gt @ t0
+    err_r = rotation_angle_deg(R_rel.T @ R_gt)
+    err_t = vector_angle_deg(np.asarray(t_rel), t_gt)
+    return float(max(err_r, np.nan_to_num(err_t, nan=180.0)))
+
+
 def relative_pose_errors(
     R_est: dict[str, np.ndarray],
     t_est: dict[str, np.ndarray],
@@ -75,13 +92,9 @@ def relative_pose_errors(
             if a not in R_est or b not in R_est:
                 errs.append(np.inf)
                 continue
-            Rg = R_gt[b] @ R_gt[a].T
-            tg = t_gt[b] - Rg @ t_gt[a]
             Re = R_est[b] @ R_est[a].T
             te = t_est[b] - Re @ t_est[a]
-            err_r = rotation_angle_deg(Re.T @ Rg)
-            err_t = vector_angle_deg(te, tg)
-            errs.append(max(err_r, np.nan_to_num(err_t, nan=180.0)))
+            errs.append(pose_error_deg(Re, te, R_gt[a], t_gt[a], R_gt[b], t_gt[b]))
     return np.array(errs)
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pycolmap
 import torch
 
-from ..evaluate import pose_auc, rotation_angle_deg, vector_angle_deg
+from ..evaluate import pose_auc, pose_error_deg
 from .data import group_batch, top_keypoints
 
 AUC_THRESHOLDS = (5, 10, 20)
@@ -62,12 +62,8 @@ def relative_pose_error(
     )
     if est is None:
         return float("inf")
-    R_gt = R1 @ R0.T
-    t_gt = t1 - R_gt @ t0
     pose = est["cam2_from_cam1"]
-    err_r = rotation_angle_deg(pose.rotation.matrix().T @ R_gt)
-    err_t = vector_angle_deg(np.asarray(pose.translation), t_gt)
-    return float(max(err_r, np.nan_to_num(err_t, nan=180.0)))
+    return pose_error_deg(pose.rotation.matrix(), pose.translation, R0, t0, R1, t1)
 
 
 def evaluate_groups(
