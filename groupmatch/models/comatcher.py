@@ -469,12 +469,7 @@ class CoMatcher(nn.Module):
         m, n = kpts_s.shape[:2]
         t = kpts_t.shape[0]
         device = kpts_s.device
-        for desc in (desc_s, desc_t):
-            if desc.shape[-1] != lg.conf["input_dim"]:
-                raise GroupmatchError(
-                    f"descriptors have dimension {desc.shape[-1]} but these LightGlue weights "
-                    f"expect {lg.conf['input_dim']}: use the matching features or weights"
-                )
+        lg.check_descriptors(desc_s, desc_t)
         mask_s = data.get("mask_s")
         if mask_s is not None:
             mask_s = mask_s.bool()

@@ -560,18 +560,22 @@ class LightGlue(nn.Module):
         with torch.autocast(device_type="cuda", enabled=self.conf["mp"] and device_type == "cuda"):
             return self._forward(data)
 
+    def check_descriptors(self, *descriptors: torch.Tensor) -> None:
+        """GroupmatchError unless every (..., D) descriptor tensor has this model's input D."""
+        for desc in descriptors:
+            if desc.shape[-1] != self.conf["input_dim"]:
+                raise GroupmatchError(
+                    f"descriptors have dimension {desc.shape[-1]} but these LightGlue weights "
+                    f"expect {self.conf['input_dim']}: use the matching features or weights"
+                )
+
     def _forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor | int]:
         kpts0, kpts1 = data["keypoints0"], data["keypoints1"]
         desc0, desc1 = data["descriptors0"], data["descriptors1"]
         b, m, _ = kpts0.shape
         n = kpts1.shape[1]
         device = kpts0.device
-        for desc in (desc0, desc1):
-            if desc.shape[-1] != self.conf["input_dim"]:
-                raise GroupmatchError(
-                    f"descriptors have dimension {desc.shape[-1]} but these LightGlue weights "
-                    f"expect {self.conf['input_dim']}: use the matching features or weights"
-                )
+        self.check_descriptors(desc0, desc1)
         mask0, mask1 = data.get("mask0"), data.get("mask1")
         mask0 = None if mask0 is None or bool(mask0.all()) else mask0.bool()
         mask1 = None if mask1 is None or bool(mask1.all()) else mask1.bool()
