@@ -24,12 +24,13 @@ import statistics
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from groupmatch.connecting import connect_group
+from groupmatch.features import extract_image
 from groupmatch.features.disk import DISK
+from groupmatch.images import read_image
 from groupmatch.matching import LightGlueMatcher
 from groupmatch.models.comatcher import CoMatcher, group_inputs
 from groupmatch.models.lightglue import LightGlue, pad_features
@@ -39,17 +40,12 @@ NO_ADAPT = {"depth_confidence": -1, "width_confidence": -1}
 
 
 def extract(indices: list[int], n: int) -> list[dict]:
+    """DISK features of the scene's images at 1024 px (keypoints in original pixels)."""
     extractor = DISK({"max_keypoints": n}, device="cpu")
-    feats = []
-    for k in indices:
-        image = cv2.cvtColor(cv2.imread(str(SCENE / "images" / f"{k:04d}.jpg")), cv2.COLOR_BGR2RGB)
-        h, w = image.shape[:2]
-        s = 1024 / max(h, w)
-        image = cv2.resize(image, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
-        f = extractor(image)
-        f["image_size"] = np.array([image.shape[1], image.shape[0]])
-        feats.append(f)
-    return feats
+    return [
+        extract_image(extractor, read_image(SCENE / "images" / f"{k:04d}.jpg"), 1024)
+        for k in indices
+    ]
 
 
 def top(f: dict, n: int) -> dict:

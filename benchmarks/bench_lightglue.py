@@ -13,11 +13,12 @@ import statistics
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
+from groupmatch.features import extract_image
 from groupmatch.features.disk import DISK
+from groupmatch.images import read_image
 from groupmatch.models.lightglue import LightGlue, pad_features
 from groupmatch.models.weights import reference_lightglue
 
@@ -25,17 +26,9 @@ SCENE = Path(__file__).parents[1].parent / "shared" / "datasets" / "fountain-P11
 
 
 def extract(names: tuple[str, str], n: int) -> list[dict]:
+    """DISK features of the scene's images at 1024 px (keypoints in original pixels)."""
     extractor = DISK({"max_keypoints": n}, device="cpu")
-    feats = []
-    for name in names:
-        image = cv2.cvtColor(cv2.imread(str(SCENE / "images" / name)), cv2.COLOR_BGR2RGB)
-        h, w = image.shape[:2]
-        s = 1024 / max(h, w)
-        image = cv2.resize(image, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
-        f = extractor(image)
-        f["image_size"] = np.array([image.shape[1], image.shape[0]])
-        feats.append(f)
-    return feats
+    return [extract_image(extractor, read_image(SCENE / "images" / name), 1024) for name in names]
 
 
 def top(f: dict, n: int) -> dict:
