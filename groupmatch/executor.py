@@ -32,7 +32,20 @@ def identity(value):
     return value
 
 
-class LocalExecutor:
+class _Executor:
+    """A context manager that closes the executor on exit."""
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class LocalExecutor(_Executor):
     """Runs every item in this process, one after the other."""
 
     name = "local"
@@ -43,15 +56,6 @@ class LocalExecutor:
             if not built:
                 state, built = setup(), True
             yield fn(state, item)
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 # Per worker process: the state of the map call it last served (Ray reuses worker processes).
@@ -67,7 +71,7 @@ def _run_on_worker(key: str, setup_box: list, fn: Callable, item):
     return fn(_worker_state[key], item)
 
 
-class RayExecutor:
+class RayExecutor(_Executor):
     """Runs items as Ray tasks (one CPU each) on a running cluster (``address``, e.g.
     ``ray://head:10001`` or ``auto``) or on a local instance started for the duration."""
 
@@ -125,12 +129,6 @@ class RayExecutor:
     def close(self) -> None:
         if self.owns_instance and self.ray.is_initialized():
             self.ray.shutdown()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def make_executor(kind: str = "local", address: str | None = None, num_cpus: int | None = None):

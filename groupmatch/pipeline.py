@@ -126,7 +126,8 @@ def native_log_to_file(path: Path):
     console messages) stays on the terminal, through a copy of the original descriptor."""
     import pycolmap
 
-    sys.stderr and sys.stderr.flush()
+    if sys.stderr is not None:
+        sys.stderr.flush()
     try:
         saved = os.dup(2)
     except OSError:  # no stderr at all: nothing to capture
