@@ -72,7 +72,7 @@ def main() -> None:
     all_feats = extract([0, 1, 2, 3, 4], max(args.points))
     lightglue = LightGlue(NO_ADAPT).eval()
     adaptive_lg = LightGlue().eval()
-    full = CoMatcher(depth_confidence=-1).eval()
+    full = CoMatcher(NO_ADAPT).eval()
     untrained = CoMatcher().eval()
     gated = CoMatcher().eval()
     torch.manual_seed(0)

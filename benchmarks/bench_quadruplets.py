@@ -73,7 +73,7 @@ SPLITS = {
 }
 RANSAC_SEED = {"eval": 0, "tune": 1}
 NO_ADAPT = {"depth_confidence": -1, "width_confidence": -1}
-DEFAULT_VARIANTS = ['{"depth_confidence": -1}', "{}"]
+DEFAULT_VARIANTS = ['{"depth_confidence": -1, "width_confidence": -1}', "{}"]
 
 
 def camera(g: dict) -> pycolmap.Camera:

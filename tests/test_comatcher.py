@@ -16,6 +16,9 @@ from groupmatch.matching import LightGlueMatcher
 from groupmatch.models.comatcher import (
     CoMatcher,
     SourceCrossBlock,
+    TargetCrossBlock,
+    _Kept,
+    _mates_in_play,
     confident_mates,
     correlate,
     correlation_weights,
@@ -29,7 +32,7 @@ from groupmatch.models.lightglue import LightGlue, apply_rotary, pad_features
 
 SCENE = Path(__file__).parents[1].parent / "shared" / "datasets" / "fountain-P11"
 NO_ADAPT = {"depth_confidence": -1, "width_confidence": -1}
-FULL = {"depth_confidence": -1}  # CoMatcher without adaptive depth
+FULL = {"depth_confidence": -1, "width_confidence": -1}  # CoMatcher without adaptivity
 OUT_KEYS = ("matches0", "matches1", "matching_scores0", "matching_scores1", "log_assignment")
 
 
@@ -96,8 +99,8 @@ def set_gates(model: CoMatcher, value: float) -> None:
 @pytest.mark.parametrize(
     "conf",
     [
-        {"correlation": False, "multiview": False, "depth_confidence": -1},
-        {"correlation": False, "skip_zero_gates": False, "depth_confidence": -1},  # gates run
+        {"correlation": False, "multiview": False, **FULL},
+        {"correlation": False, "skip_zero_gates": False, **FULL},  # gates run
     ],
     ids=["trunk", "zero-gates"],
 )
@@ -125,7 +128,7 @@ def test_zero_gates_without_correlation_equal_parallel_lightglue(group, conf, dt
 
 def test_one_source_is_lightglue(group):
     # Correlation and multiview on: nothing to share with one source.
-    model = CoMatcher(depth_confidence=-1).eval()
+    model = CoMatcher(FULL).eval()
     source, target = group["sources"][1], group["target"]
     got = match_group(model, target, [source], [np.full(len(source["keypoints"]), -1)])
     ref = lightglue_pair(group["lightglue"], source, target, torch.float32)
@@ -142,10 +145,14 @@ def lightglue_batch(model: LightGlue, pairs: list[tuple[dict, dict]]) -> dict:
         return model(data)
 
 
-def test_adaptive_depth_one_source_equals_adaptive_lightglue(group):
-    """M = 1: CoMatcher's early stop is LightGlue's (depth adaptivity on, width off)."""
-    model = CoMatcher().eval()
-    lightglue = LightGlue(width_confidence=-1).eval()
+WIDTH = pytest.mark.parametrize("width", [0.99, -1], ids=["pruning", "no-pruning"])
+
+
+@WIDTH
+def test_adaptive_depth_one_source_equals_adaptive_lightglue(group, width):
+    """M = 1: CoMatcher's early stop and point pruning are LightGlue's."""
+    model = CoMatcher(width_confidence=width).eval()
+    lightglue = LightGlue(width_confidence=width).eval()
     target = group["target"]
     stops = []
     for k, source in enumerate(group["sources"]):
@@ -163,13 +170,26 @@ def test_adaptive_depth_one_source_equals_adaptive_lightglue(group):
     assert min(stops) < 9  # the pairs really stop early
 
 
-def test_adaptive_depth_stops_each_pair_at_its_lightglue_depth(group):
+@WIDTH
+def test_adaptive_depth_stops_each_pair_at_its_lightglue_depth(group, width):
     """M = 4, zero gates, no correlation: every pair stops where single-pair adaptive LightGlue
-    stops and has its matches, although pairs that stopped stay in the pass as context."""
+    stops and has its matches (with its point pruning, or without), although pairs that stopped
+    stay in the pass as context and the pairs prune different points."""
     sources, target = group["sources"], group["target"]
-    lightglue = LightGlue(width_confidence=-1).eval()
+    lightglue = LightGlue(width_confidence=width).eval()
     singles = [lightglue_pair(lightglue, f, target, torch.float32) for f in sources]
-    pred = run(CoMatcher(correlation=False).eval(), group_inputs(target, sources, group["tracks"]))
+    model = CoMatcher(correlation=False, width_confidence=width).eval()
+    pred = run(model, group_inputs(target, sources, group["tracks"]))
+    if width > 0:  # pruned as LightGlue prunes: a point survives each step it survived there
+        for k, f in enumerate(sources):
+            n = len(f["keypoints"])
+            steps = singles[k]["stop"]  # 1 + the pruning steps, one after each layer but the last
+            kept_lg = singles[k]["prune0"][0] == steps
+            assert torch.equal(pred["kept_s"][k, :n], kept_lg)
+            assert not pred["kept_s"][k, n:].any()
+            kept_t = singles[k]["prune1"][0] == steps
+            assert torch.equal(pred["kept_t"][k], kept_t)
+        assert not pred["kept_s"][:, :200].all()  # something was pruned
     own = [r["stop"] for r in singles]
     assert pred["stops"].tolist() == own and pred["stop"] == max(own)
     assert len(set(own)) > 1 and max(own) < 9  # pairs stop at different layers
@@ -177,8 +197,9 @@ def test_adaptive_depth_stops_each_pair_at_its_lightglue_depth(group):
         n = len(f["keypoints"])
         assert torch.equal(pred["matches0"][k, :n], singles[k]["matches0"][0])
         assert torch.equal(pred["matches1"][k], singles[k]["matches1"][0])
+        # float32: masked padding and LightGlue's exact subsets round differently
         torch.testing.assert_close(
-            pred["matching_scores0"][k, :n], singles[k]["matching_scores0"][0], atol=1e-5, rtol=0
+            pred["matching_scores0"][k, :n], singles[k]["matching_scores0"][0], atol=1e-4, rtol=0
         )
         # Confidences exist up to the pair's own stop, NaN after it.
         conf = pred["confidences"][:, k, :n]
@@ -190,7 +211,7 @@ def test_adaptive_depth_with_stopped_pairs_as_context(group):
     """Gated and correlated: pairs stop at different layers, and those that stop first have the
     results of a full-depth pass cut at that layer (the model is the same up to there)."""
     sources, target = group["sources"], group["target"]
-    model = CoMatcher(theta=(0.95, 0.99)).eval()
+    model = CoMatcher(theta=(0.95, 0.99), width_confidence=-1).eval()
     set_gates(model, 0.1)
     data = group_inputs(target, sources, group["tracks"])
     pred = run(model, data)
@@ -198,7 +219,7 @@ def test_adaptive_depth_with_stopped_pairs_as_context(group):
     assert stops.min() < stops.max() <= 9 and pred["stop"] == int(stops.max())
     # Run everything to the first pair's stopping layer: the pairs stopping there agree.
     first = int(stops.min())
-    capped = CoMatcher(theta=(0.95, 0.99), depth_confidence=-1).eval()
+    capped = CoMatcher(theta=(0.95, 0.99), depth_confidence=-1, width_confidence=-1).eval()
     capped.load_state_dict(model.state_dict())
     capped.lightglue.conf["n_layers"] = first
     ref = run(capped, data)
@@ -295,7 +316,10 @@ def test_correlated_cross_attention_matches_full_probabilities(group):
     affected = (conf < 0.7) & (mates >= 0).any(1)
     assert affected.sum() >= 2
     with torch.no_grad():
-        got_s, got_t = CoMatcher._correlated_cross(block, x_s, x_t, None, mates, conf, affected)
+        everything = _Kept(None, False)
+        got_s, got_t = CoMatcher._correlated_cross(
+            block, x_s, x_t, x_s, x_t, everything, everything, None, mates, conf, affected
+        )
         qk_s, _ = block.project(x_s)
         qk_t, v_t = block.project(x_t)
         probs = correlate(block.attention_probs(qk_s, qk_t), conf, mates, affected)
@@ -303,6 +327,85 @@ def test_correlated_cross_attention_matches_full_probabilities(group):
         _, ref_t = block(x_s, x_t)
     torch.testing.assert_close(got_s, ref_s, atol=1e-5, rtol=0)
     torch.testing.assert_close(got_t, ref_t, atol=1e-5, rtol=0)
+
+
+def test_correlated_cross_attention_over_pruned_points(group):
+    """With points pruned per pair, a mixed distribution is the mates' distributions over their
+    own copies' points in play, restricted to u's copy's points in play and renormalised."""
+    torch.manual_seed(1)
+    block = group["lightglue"].transformers[3].cross_attn
+    m, n, t = 3, 20, 15
+    x_s, x_t = torch.randn(m, n, 256), torch.randn(m, t, 256)
+    keep_s, keep_t = torch.rand(m, n) < 0.8, torch.rand(m, t) < 0.7
+    keep_t[:, 0] = True
+    mates = torch.full((m, m, n), -1)
+    mates[0, 1, :8], mates[1, 0, :8] = torch.arange(8), torch.arange(8)
+    mates[0, 2, :8], mates[2, 0, :8] = torch.arange(8), torch.arange(8)
+    mates = _mates_in_play(mates, keep_s)
+    conf = torch.rand(m, n)
+    affected = (conf < 0.7) & (mates >= 0).any(1) & keep_s
+    assert affected.sum() >= 2 and (~keep_t).any(1).all()
+    ks, kt = _Kept(keep_s, True), _Kept(keep_t, True)
+    with torch.no_grad():
+        got_s, got_t = CoMatcher._correlated_cross(
+            block, x_s, x_t, ks.gather(x_s), kt.gather(x_t), ks, kt, keep_t, mates, conf, affected
+        )
+        qk_s, _ = block.project(x_s)
+        qk_t, v_t = block.project(x_t)
+        probs = correlate(block.attention_probs(qk_s, qk_t, keep_t), conf, mates, affected)
+        probs = probs * keep_t[:, None, None, :]
+        probs = probs / probs.sum(-1, keepdim=True)
+        ref_s = block.update(x_s, block.aggregate(probs, v_t))
+        _, ref_t = block(x_s, x_t, keep_s, keep_t)
+    real_s = ks.mask[..., None].expand_as(got_s)
+    torch.testing.assert_close(got_s[real_s], ks.gather(ref_s)[real_s], atol=1e-5, rtol=0)
+    real_t = kt.mask[..., None].expand_as(got_t)
+    torch.testing.assert_close(got_t[real_t], kt.gather(ref_t)[real_t], atol=1e-5, rtol=0)
+    # The renormalisation mattered: mixed rows put mass on points pruned from their own copy.
+    raw = correlate(block.attention_probs(qk_s, qk_t, keep_t), conf, mates, affected)
+    lost = (raw * ~keep_t[:, None, None, :]).sum(-1)  # (M, H, N)
+    view, point = affected.nonzero(as_tuple=True)
+    assert lost[view, :, point].max() > 1e-3
+
+
+def test_target_cross_ignores_points_pruned_from_other_copies():
+    torch.manual_seed(0)
+    block = TargetCrossBlock(32, 4, gate_init=0.5).eval()
+    x = torch.randn(3, 6, 32)
+    mask = torch.ones(3, 6, dtype=torch.bool)
+    mask[1, 2] = False  # point 2 left copy 1
+    with torch.no_grad():
+        got = block.message(x, mask=mask)
+        without_copy1 = block.message(x[[0, 2]])
+        plain = block.message(x)
+    # For point 2, copy 0 hears only copy 2, as if copy 1 were not there; other points hear both.
+    torch.testing.assert_close(got[0, 2], without_copy1[0, 2], atol=1e-6, rtol=0)
+    torch.testing.assert_close(got[0, [0, 1, 3, 4, 5]], plain[0, [0, 1, 3, 4, 5]])
+    assert not torch.allclose(got[0, 2], plain[0, 2], atol=1e-4)
+    # A point pruned from every other copy gets no message.
+    mask[:, 4] = False
+    mask[0, 4] = True
+    with torch.no_grad():
+        msg = block.message(x, mask=mask)
+        zero = block.out_proj(torch.zeros(32))
+    torch.testing.assert_close(msg[0, 4], zero)
+
+
+def test_pruning_with_gates_and_correlation(group):
+    """A trained-like model (non-zero gates, correlation) prunes, and pruned points never match."""
+    sources, target = group["sources"], group["target"]
+    model = CoMatcher(theta=(0.95, 0.99)).eval()
+    set_gates(model, 0.1)
+    data = group_inputs(target, sources, group["tracks"])
+    pred = run(model, data)
+    unpruned = run(CoMatcher(theta=(0.95, 0.99), width_confidence=-1).eval(), data)
+    assert "kept_s" not in unpruned
+    kept_s, kept_t = pred["kept_s"], pred["kept_t"]
+    assert (~kept_s & data["mask_s"]).any() and (~kept_t).any()
+    assert (pred["matches0"][~kept_s] == -1).all() and (pred["matches1"][~kept_t] == -1).all()
+    # Pruning removes the unmatchable: most matches survive it.
+    same = (pred["matches0"] == unpruned["matches0"]) & (unpruned["matches0"] > -1)
+    assert same.sum() >= 0.9 * (unpruned["matches0"] > -1).sum()
 
 
 def test_source_cross_geometric_constraint():

@@ -18,7 +18,7 @@ copied). Each of the L layers is:
 
 Source and Target Cross enter through ``x + g * MLP([x | m])`` with a per-channel gate ``g``
 initialised to ``gate_init`` (0): untrained, they are the identity, and with ``correlation`` off the
-model reproduces LightGlue pair by pair (with the same depth adaptivity, width pruning off).
+model reproduces LightGlue pair by pair (with the same depth and width adaptivity).
 
 Confidences: after each layer ``l < L - 1`` LightGlue's ``token_confidence[l]`` scores every point;
 the source points' values drive the correlation of layer ``l + 1`` (the head was trained on that
@@ -30,18 +30,23 @@ no better on that split).
 
 Adaptive depth (``depth_confidence``, inference only: eval mode with gradients disabled): after
 layer ``l < L - 1``, LightGlue's stopping rule (more than ``depth_confidence`` of the points of the
-source and of the target copy at or above the layer's confidence threshold) is evaluated for every
-source-target pair still running. A pair that passes takes its result from the match head of that
-layer (as LightGlue does) and stops being updated, but stays in the pass as context: the running
-pairs still attend to its features in Source Cross and Target Cross, and its points still serve
-as track mates in the correlation (their attention distributions come from the frozen features
-and the current layer's projections). The pass ends when every pair has stopped; ``stops`` gives
-each pair's depth, ``stop`` the pass's. With zero gates and no correlation every pair is then
-single-pair adaptive LightGlue (width pruning off). Width pruning is not offered: Target
-Cross needs the same target points in every copy, and Source Cross and the correlation index
-source points by their track mates, so per-pair point sets would need re-indexing every layer;
-on CPU at 1024 points LightGlue's pruning saves little anyway (measured: the adaptive time is
-that of its mean depth).
+source and of the target copy at or above the layer's confidence threshold; pruned points count as
+confident) is evaluated for every source-target pair still running. A pair that passes takes its
+result from the match head of that layer (as LightGlue does) and stops being updated, but stays in
+the pass as context: the running pairs still attend to its features in Source Cross and Target
+Cross, and its points still serve as track mates in the correlation (their attention
+distributions come from the frozen features and the current layer's projections). The pass ends
+when every pair has stopped; ``stops`` gives each pair's depth, ``stop`` the pass's.
+
+Width pruning (``width_confidence``, inference only), as LightGlue's, per pair: after each layer
+but the last, a point of a running pair that is confident and confidently unmatchable leaves
+that pair (each target copy prunes its own points). Per layer the running pairs' points in play
+are gathered to the front (padded to the most any pair keeps), so pruning saves time as in
+LightGlue. A pruned point is frozen, no key in any attention (Source and Target Cross
+included), unmatched, and no track mate for the correlation; a mixed distribution is restricted
+to the target points in play in its own copy and renormalised. With zero gates and no correlation
+every pair is then single-pair adaptive LightGlue, pruning included (``kept_s``/``kept_t`` give the
+points left at the end).
 
 Shapes: ``M`` sources, ``N`` (padded) source keypoints, ``T`` target keypoints, ``D`` feature dim,
 ``H`` heads, ``Dh = D / H``. Keypoints in LightGlue's pixel convention (top-left pixel centre at 0).
@@ -65,7 +70,9 @@ from .lightglue import (
     _model_device,
     _to_numpy_matches,
     apply_rotary,
+    compact_order,
     filter_matches,
+    keep_points,
     key_mask,
     merge_heads,
     normalize_keypoints,
@@ -253,22 +260,34 @@ class SourceCrossBlock(_GatedBlock):
 class TargetCrossBlock(_GatedBlock):
     """Each target point attends to the same point in the other M - 1 target copies.
 
-    ``forward(x, active=None)``: x (M, T, D), the target copies; returns (M, T, D) with only the
-    ``active`` (M,) bool copies updated (all when None; the others still serve as keys).
+    ``forward(x, active=None, mask=None)``: x (M, T, D), the target copies; returns (M, T, D)
+    with only the ``active`` (M,) bool copies updated (all when None; the others still serve as
+    keys). ``mask`` (M, T) bool: the points still in play in each copy (width pruning); a point
+    pruned from a copy is no key there.
     """
 
-    def message(self, x: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
+    def message(
+        self, x: torch.Tensor, active: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Messages (M, T, D), or (A, T, D) to the active copies."""
         m = x.shape[0]
         q, k, v = self.qkv(x)  # (M, H, T, Dh)
         views = torch.arange(m, device=x.device)
         rows = views if active is None else views[active]
         sim = torch.einsum("ihtd,jhtd->htij", q[rows], k) * self.head_dim**-0.5
-        probs = sim.masked_fill(rows[:, None] == views[None], -float("inf")).softmax(-1)
+        blocked = rows[:, None] == views[None]  # (A, M)
+        if mask is not None:
+            blocked = blocked[None] | ~mask.T[:, None, :]  # (T, A, M)
+            blocked = blocked[None]  # (1, T, A, M) over heads
+        probs = sim.masked_fill(blocked, -float("inf")).softmax(-1)
+        if mask is not None:
+            probs = probs.nan_to_num()  # no other copy keeps the point: no message
         return self.out_proj(merge_heads(torch.einsum("htij,jhtd->ihtd", probs, v)))
 
-    def forward(self, x: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
-        return self.update_rows(x, self.message(x, active), active)
+    def forward(
+        self, x: torch.Tensor, active: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        return self.update_rows(x, self.message(x, active, mask), active)
 
 
 def correlation_weights(
@@ -312,18 +331,36 @@ def pairs_confident(
     mask_s: torch.Tensor | None,
     threshold: float,
     min_ratio: float,
+    mask_t: torch.Tensor | None = None,
+    counts: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """LightGlue's stopping rule per source-target pair: (M,) bool, True where more than
-    ``min_ratio`` of the source's real points and the target copy's points have a token
-    confidence of at least ``threshold``; token_s (M, N), token_t (M, T), mask_s (M, N) or None.
+    ``min_ratio`` of the source's and the target copy's points have a token confidence of at
+    least ``threshold``; token_s (M, N), token_t (M, T) of the points in play, masks (M, N),
+    (M, T) of the real ones (None: all). ``counts`` (source, target) (M,) the points each pair
+    started with (default: the real ones): pruned points count as confident, as in LightGlue.
     A pair with no points on one side counts as confident (nothing to match)."""
     unsure_s = token_s < threshold
+    unsure_t = token_t < threshold
     if mask_s is not None:
         unsure_s &= mask_s
-    n_s = token_s.new_full(token_s.shape[:1], token_s.shape[1]) if mask_s is None else mask_s.sum(1)
-    t = token_t.shape[1]
-    ratio = 1.0 - (unsure_s.sum(1) + (token_t < threshold).sum(1)).float() / (n_s + t)
-    return (ratio > min_ratio) | (n_s == 0) | (t == 0)
+    if mask_t is not None:
+        unsure_t &= mask_t
+    if counts is None:
+        n_s = (
+            token_s.new_full(token_s.shape[:1], token_s.shape[1])
+            if mask_s is None
+            else mask_s.sum(1)
+        )
+        n_t = (
+            token_t.new_full(token_t.shape[:1], token_t.shape[1])
+            if mask_t is None
+            else mask_t.sum(1)
+        )
+    else:
+        n_s, n_t = counts
+    ratio = 1.0 - (unsure_s.sum(1) + unsure_t.sum(1)).float() / (n_s + n_t).clamp(min=1)
+    return (ratio > min_ratio) | (n_s == 0) | (n_t == 0)
 
 
 def correlate(
@@ -364,6 +401,108 @@ def _put(t: torch.Tensor, active: torch.Tensor | None, rows: torch.Tensor) -> to
     return out
 
 
+def _mates_in_play(mates: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    """``mates`` (M, M, N) without the mates pruned from their own pair (``keep`` (M, N))."""
+    if keep is None:
+        return mates
+    m, _, n = mates.shape
+    mate_kept = keep[None].expand(m, m, n).gather(2, mates.clamp(min=0))
+    return mates.masked_fill((mates < 0) | ~mate_kept, -1)
+
+
+def _keep_rows(
+    old: torch.Tensor | None,
+    kept: _Kept,
+    survivors: torch.Tensor,
+    done: torch.Tensor,
+    shape: tuple[int, int],
+) -> torch.Tensor:
+    """The running pairs' full keep rows (R, N) after pruning: ``survivors`` (R, K) over the
+    compact points of ``kept``; pairs that are ``done`` (R,) keep their rows."""
+    old = torch.ones(shape, dtype=torch.bool, device=done.device) if old is None else old
+    if kept.order is None:
+        new = survivors if kept.mask is None else survivors & kept.mask
+    else:
+        new = torch.zeros_like(old).scatter(1, kept.order, survivors)
+    return torch.where(done[:, None], old, new)
+
+
+def _put_keep(
+    keep: torch.Tensor | None, running: torch.Tensor, rows: torch.Tensor | None, shape
+) -> torch.Tensor | None:
+    """The keep mask (M, N) with the running pairs' rows replaced."""
+    if rows is None:
+        return keep
+    full = torch.ones(shape, dtype=torch.bool, device=rows.device) if keep is None else keep
+    return _put(full, None if bool(running.all()) else running, rows)
+
+
+def _full_keep(keep: torch.Tensor | None, shape, device) -> torch.Tensor:
+    return torch.ones(shape, dtype=torch.bool, device=device) if keep is None else keep
+
+
+class _Kept:
+    """The points still in play in the running pairs (width pruning), gathered to the front.
+
+    ``keep`` (A, N) bool per running pair, or None (every point); with ``compact`` False nothing
+    was pruned yet and nothing is gathered: ``mask`` is then ``keep`` itself (the padding mask).
+    Otherwise ``order`` (A, K) holds the original index of each compact entry and ``mask``
+    (A, K) which entries are real (None: all).
+    """
+
+    def __init__(self, keep: torch.Tensor | None, compact: bool) -> None:
+        if compact and keep is not None:
+            self.order, self.mask = compact_order(keep)
+        else:
+            self.order, self.mask = None, keep
+
+    def _index(self, x: torch.Tensor) -> torch.Tensor:
+        trailing = x.shape[2:]
+        return self.order.reshape(*self.order.shape, *(1,) * len(trailing)).expand(
+            -1, -1, *trailing
+        )
+
+    def gather(self, x: torch.Tensor) -> torch.Tensor:
+        """Full rows (A, N, ...) -> compact rows (A, K, ...)."""
+        return x if self.order is None else x.gather(1, self._index(x))
+
+    def gather_enc(self, enc: torch.Tensor) -> torch.Tensor:
+        """Rotary encodings (2, A, 1, N, Dh) -> (2, A, 1, K, Dh)."""
+        if self.order is None:
+            return enc
+        o = self.order
+        return enc.gather(
+            -2, o[None, :, None, :, None].expand(*enc.shape[:3], *o.shape[1:], enc.shape[-1])
+        )
+
+    def scatter(self, x: torch.Tensor, compact: torch.Tensor) -> torch.Tensor:
+        """Full rows (A, N, ...) with the kept points replaced by ``compact`` (A, K, ...)."""
+        if self.order is None:
+            return compact
+        idx = self._index(x)
+        if self.mask is not None:
+            real = self.mask.reshape(*self.mask.shape, *(1,) * (x.dim() - 2))
+            compact = torch.where(real, compact, x.gather(1, idx))
+        return x.scatter(1, idx, compact)
+
+    def row(self, r: int) -> torch.Tensor | None:
+        """The mask (1, K) of compact row ``r``, or None."""
+        return None if self.mask is None else self.mask[r : r + 1]
+
+    def positions(self, n: int) -> torch.Tensor | None:
+        """(A, N) long: the compact index of each point, -1 where it is not in play; None when
+        nothing is gathered (the index is the point's own)."""
+        if self.order is None:
+            return None
+        a, k = self.order.shape
+        value = torch.arange(k, device=self.order.device).expand(a, k)
+        if self.mask is not None:
+            value = torch.where(self.mask, value, -1)
+        return torch.full((a, n), -1, dtype=torch.long, device=self.order.device).scatter(
+            1, self.order, value
+        )
+
+
 class CoMatcher(nn.Module):
     """Multi-view matcher for one group: M sources against one target in one pass.
 
@@ -383,6 +522,7 @@ class CoMatcher(nn.Module):
         "theta": "lightglue",
         "confident_mates": False,  # correlation only borrows from more confident mates
         "depth_confidence": 0.95,  # adaptive depth in inference (as LightGlue's), -1 disables
+        "width_confidence": 0.99,  # point pruning in inference (as LightGlue's), -1 disables
         "filter_threshold": 0.1,
         "gate_init": 0.0,
         "skip_zero_gates": True,  # skip Source/Target Cross whose gate is exactly zero (identity)
@@ -460,7 +600,9 @@ class CoMatcher(nn.Module):
         (M,) long the layers each pair ran (L unless adaptive depth stopped it early), ``stop``
         (int) their maximum, the layers the pass ran; ``confidences`` (min(stop, L-1), M, N)
         the token confidence of each source point after layers 0.. (the input of layers 1..;
-        used by the correlation and the stopping rule), NaN after its pair stopped.
+        used by the correlation and the stopping rule), NaN after its pair stopped. With width
+        pruning also ``kept_s`` (M, N) and ``kept_t`` (M, T) bool: the points each pair had left
+        (pruned or padded points are False, and never match; -inf in ``log_assignment``).
         """
         lg = self.lightglue
         kpts_s, desc_s = data["keypoints_s"], data["descriptors_s"]
@@ -503,71 +645,113 @@ class CoMatcher(nn.Module):
         correlation = self.conf["correlation"] and m > 1 and bool((mates >= 0).any())
         has_mate = (mates >= 0).any(1)  # (M, N)
         adaptive = self.adaptive_depth()
+        prune = self.width_pruning()
+        prune_min = lg.pruning_min_kpts(device)
         geometric = self.conf["geometric"]
         # Pairs still running (None: all). A pair that has stopped keeps its features, which the
         # others still see through Source Cross, Target Cross and the correlation.
         active: torch.Tensor | None = None
+        # Points in play per pair (None: all real points); pruned ones are frozen and no keys.
+        keep_s, keep_t, pruned = mask_s, None, False
+        counts = (n_real, torch.full((m,), t, device=device))
         stops = torch.full((m,), n_layers, dtype=torch.long, device=device)
         scores = None
         conf_now = None  # (M, N) each source point's latest confidence
         confidences = []
         for i in range(n_layers):
             layer = lg.transformers[i]
-            sub_mask = _rows(mask_s, active)
-            x_s = _put(
-                x_s, active, layer.self_attn(_rows(x_s, active), _rows_enc(enc_s, active), sub_mask)
+            # The running pairs' points in play, gathered (a no-op until something is pruned).
+            ks, kt = _Kept(_rows(keep_s, active), pruned), _Kept(_rows(keep_t, active), pruned)
+            xs = layer.self_attn(
+                ks.gather(_rows(x_s, active)), ks.gather_enc(_rows_enc(enc_s, active)), ks.mask
             )
-            x_t = _put(
-                x_t, active, layer.self_attn(_rows(x_t, active), _rows_enc(enc_t, active), None)
+            xt = layer.self_attn(
+                kt.gather(_rows(x_t, active)), kt.gather_enc(_rows_enc(enc_t, active)), kt.mask
             )
-            if multiview:
-                sc, tc = self.source_cross[i], self.target_cross[i]
-                if not (self.conf["skip_zero_gates"] and sc.is_identity()):
-                    x_s = sc(x_s, enc_s, mask_s, mates, geometric, active)
-                if not (self.conf["skip_zero_gates"] and tc.is_identity()):
-                    x_t = tc(x_t, active)
+            sc, tc = self.source_cross[i], self.target_cross[i]
+            skip = self.conf["skip_zero_gates"]
+            run_sc = multiview and not (skip and sc.is_identity())
+            run_tc = multiview and not (skip and tc.is_identity())
+            if run_sc or run_tc:
+                x_s = _put(x_s, active, ks.scatter(_rows(x_s, active), xs))
+                x_t = _put(x_t, active, kt.scatter(_rows(x_t, active), xt))
+                if run_sc:
+                    x_s = sc(x_s, enc_s, keep_s, mates, geometric, active)
+                if run_tc:
+                    x_t = tc(x_t, active, keep_t)
+                xs, xt = ks.gather(_rows(x_s, active)), kt.gather(_rows(x_t, active))
             affected, layer_mates, layer_has = None, mates, has_mate
             if correlation and i > 0:
+                if pruned:  # a pruned mate has no attention distribution to lend
+                    layer_mates = _mates_in_play(layer_mates, keep_s)
                 if self.conf["confident_mates"]:
-                    layer_mates = confident_mates(conf_now, mates)
+                    layer_mates = confident_mates(conf_now, layer_mates)
+                if layer_mates is not mates:
                     layer_has = (layer_mates >= 0).any(1)
                 affected = (conf_now < self.theta[i]) & layer_has
+                if keep_s is not None:
+                    affected &= keep_s
                 if active is not None:
                     affected &= active[:, None]
                 affected = affected if bool(affected.any()) else None
             if affected is None:
-                new_s, new_t = layer.cross_attn(_rows(x_s, active), _rows(x_t, active), sub_mask)
-                x_s, x_t = _put(x_s, active, new_s), _put(x_t, active, new_t)
+                xs, xt = layer.cross_attn(xs, xt, ks.mask, kt.mask)
             else:
-                x_s, x_t = self._correlated_cross(
-                    layer.cross_attn, x_s, x_t, mask_s, layer_mates, conf_now, affected, active
-                )
+                # the mates' distributions need every pair's current features
+                x_s = _put(x_s, active, ks.scatter(_rows(x_s, active), xs))
+                x_t = _put(x_t, active, kt.scatter(_rows(x_t, active), xt))
+                xs, xt = self._correlated_cross(
+                    layer.cross_attn, x_s, x_t, xs, xt, ks, kt, keep_t, layer_mates, conf_now,
+                    affected, active,
+                )  # fmt: skip
+            x_s = _put(x_s, active, ks.scatter(_rows(x_s, active), xs))
+            x_t = _put(x_t, active, kt.scatter(_rows(x_t, active), xt))
             if i == n_layers - 1:
                 break
             head = lg.token_confidence[i].token
-            token_s = head(_rows(x_s, active).detach()).squeeze(-1)
-            conf_now = token_s if active is None else _put(conf_now, active, token_s)
+            token_s = head(xs.detach()).squeeze(-1)  # (A, K) of the points in play
+            if conf_now is None:
+                conf_now = x_s.new_zeros((m, n))
+            conf_now = _put(conf_now, active, ks.scatter(_rows(conf_now, active), token_s))
             confidences.append(
                 conf_now if active is None else conf_now.masked_fill(~active[:, None], torch.nan)
             )
-            if not adaptive:
+            if not (adaptive or prune):
                 continue
-            token_t = head(_rows(x_t, active).detach()).squeeze(-1)
-            th, ratio = lg.confidence_thresholds[i], self.conf["depth_confidence"]
-            done = pairs_confident(token_s, token_t, sub_mask, th, ratio)
-            if not bool(done.any()):
-                continue
+            token_t = head(xt.detach()).squeeze(-1) if adaptive else None
+            th = lg.confidence_thresholds[i]
             running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
-            finished = running.clone()
-            finished[running] = done
-            scores = self._store_scores(scores, finished, i, x_s, x_t, mask_s)
-            stops[finished] = i + 1
-            active = running & ~finished
-            if not bool(active.any()):
-                break
+            done = torch.zeros(token_s.shape[0], dtype=torch.bool, device=device)
+            if adaptive:
+                ratio = self.conf["depth_confidence"]
+                sub_counts = (_rows(counts[0], active), _rows(counts[1], active))
+                done = pairs_confident(token_s, token_t, ks.mask, th, ratio, kt.mask, sub_counts)
+            if bool(done.any()):
+                finished = running.clone()
+                finished[running] = done
+                scores = self._store_scores(scores, finished, i, x_s, x_t, keep_s, keep_t)
+                stops[finished] = i + 1
+                active = running & ~finished
+                if not bool(active.any()):
+                    break
+            if prune:
+                assignment = lg.log_assignment[i]
+                width = self.conf["width_confidence"]
+                new_s, new_t = _rows(keep_s, running), _rows(keep_t, running)
+                if xs.shape[1] > prune_min:
+                    kept = keep_points(
+                        assignment, xs, token_s if adaptive else None, ks.mask, width, th
+                    )
+                    new_s = _keep_rows(new_s, ks, kept, done, (int(running.sum()), n))
+                if xt.shape[1] > prune_min:
+                    kept = keep_points(assignment, xt, token_t, kt.mask, width, th)
+                    new_t = _keep_rows(new_t, kt, kept, done, (int(running.sum()), t))
+                keep_s = _put_keep(keep_s, running, new_s, (m, n))
+                keep_t = _put_keep(keep_t, running, new_t, (m, t))
+                pruned = True
         if active is None or bool(active.any()):
             running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
-            scores = self._store_scores(scores, running, n_layers - 1, x_s, x_t, mask_s)
+            scores = self._store_scores(scores, running, n_layers - 1, x_s, x_t, keep_s, keep_t)
 
         m0, m1, ms0, ms1 = filter_matches(scores, self.conf["filter_threshold"])
         if mask_s is not None:
@@ -576,7 +760,7 @@ class CoMatcher(nn.Module):
         m1 = m1.masked_fill(empty[:, None], -1)
         ms1 = ms1.masked_fill(empty[:, None], 0)
         conf_out = torch.stack(confidences) if confidences else x_s.new_zeros((0, m, n))
-        return {
+        out = {
             "matches0": m0,
             "matches1": m1,
             "matching_scores0": ms0,
@@ -586,6 +770,10 @@ class CoMatcher(nn.Module):
             "stop": int(stops.max()),
             "stops": stops,
         }
+        if prune:
+            out["kept_s"] = _full_keep(keep_s, (m, n), device)
+            out["kept_t"] = _full_keep(keep_t, (m, t), device)
+        return out
 
     def _store_scores(
         self,
@@ -594,14 +782,16 @@ class CoMatcher(nn.Module):
         layer: int,
         x_s: torch.Tensor,
         x_t: torch.Tensor,
-        mask_s: torch.Tensor | None,
+        keep_s: torch.Tensor | None,
+        keep_t: torch.Tensor | None,
     ) -> torch.Tensor:
         """Log assignments (M, N+1, T+1) with the rows of ``pairs`` (M,) bool from the match
-        head of ``layer``."""
+        head of ``layer``, over the points in play (``keep_s`` (M, N), ``keep_t`` (M, T) or
+        None: all); pruned points are -inf, like padding."""
         head = self.lightglue.log_assignment[layer]
         if scores is None and bool(pairs.all()):
-            return head.scores(x_s, x_t, mask_s, None)
-        part = head.scores(x_s[pairs], x_t[pairs], _rows(mask_s, pairs), None)
+            return head.scores(x_s, x_t, keep_s, keep_t)
+        part = head.scores(x_s[pairs], x_t[pairs], _rows(keep_s, pairs), _rows(keep_t, pairs))
         if scores is None:
             scores = part.new_zeros((x_s.shape[0], *part.shape[1:]))
         scores[pairs] = part
@@ -610,16 +800,25 @@ class CoMatcher(nn.Module):
     def adaptive_depth(self) -> bool:
         """Early stopping applies: ``depth_confidence`` > 0, eval mode and no gradients (training
         always runs, and supervises, every layer)."""
-        return (
-            self.conf["depth_confidence"] > 0 and not self.training and not torch.is_grad_enabled()
-        )
+        return self._inference() and self.conf["depth_confidence"] > 0
+
+    def width_pruning(self) -> bool:
+        """Point pruning applies: ``width_confidence`` > 0, eval mode and no gradients."""
+        return self._inference() and self.conf["width_confidence"] > 0
+
+    def _inference(self) -> bool:
+        return not self.training and not torch.is_grad_enabled()
 
     @staticmethod
     def _correlated_cross(
         block,
         x_s: torch.Tensor,
         x_t: torch.Tensor,
-        mask_s: torch.Tensor | None,
+        xs: torch.Tensor,
+        xt: torch.Tensor,
+        ks: _Kept,
+        kt: _Kept,
+        keep_t: torch.Tensor | None,
         mates: torch.Tensor,
         conf: torch.Tensor,
         affected: torch.Tensor,
@@ -627,25 +826,20 @@ class CoMatcher(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """LightGlue's cross-attention with the correlated distributions of affected rows.
 
-        Only the rows that mix (affected points and their mates) get explicit probabilities;
-        the others keep the fused attention, so they equal LightGlue's messages. Only the
-        ``active`` pairs (M,) bool are updated; mates may lie in any pair.
+        x_s (M, N, D), x_t (M, T, D): every pair's features (stopped ones included); xs (A, K,
+        D), xt (A, Kt, D): the running pairs' points in play (``ks``, ``kt``), which get updated
+        and returned. Only the rows that mix (affected points and their mates) get explicit
+        probabilities, over their own target copy's points in play (``keep_t`` (M, T) or None);
+        the others keep the fused attention, so they equal LightGlue's messages. A mixed
+        distribution is restricted to the points in play in u's own copy and renormalised.
         """
         m, n, _ = x_s.shape
-        qk_s, v_s = block.project(x_s)
-        qk_t, v_t = block.project(x_t)
-        msg_s = block.inner_attn(
-            _rows(qk_s, active), _rows(qk_t, active), _rows(v_t, active), None, scale=1.0
-        )  # (A, H, N, Dh)
-        msg_t = block.inner_attn(
-            _rows(qk_t, active),
-            _rows(qk_s, active),
-            _rows(v_s, active),
-            key_mask(_rows(mask_s, active)),
-            scale=1.0,
-        )
+        qk_s, v_s = block.project(xs)
+        qk_t, v_t = block.project(xt)
+        msg_s = block.inner_attn(qk_s, qk_t, v_t, key_mask(kt.mask), scale=1.0)  # (A, H, K, Dh)
+        msg_t = block.inner_attn(qk_t, qk_s, v_s, key_mask(ks.mask), scale=1.0)
         views = torch.arange(m, device=x_s.device)
-        slot = views if active is None else torch.cumsum(active, 0) - 1  # pair -> row of msg_s
+        slot = views if active is None else torch.cumsum(active, 0) - 1  # pair -> row of xs
 
         rows, sources, weights = correlation_weights(conf, mates, affected)
         needed = torch.zeros(m * n, dtype=torch.bool, device=x_s.device)
@@ -653,23 +847,46 @@ class CoMatcher(nn.Module):
         needed = needed.reshape(m, n)
         pos = torch.full((m * n,), -1, dtype=torch.long, device=x_s.device)
         pos[needed.reshape(-1)] = torch.arange(int(needed.sum()), device=x_s.device)
+        positions = ks.positions(n)
+        running = torch.ones(m, dtype=torch.bool) if active is None else active.cpu()
         probs = []
         for j in range(m):
             sel = torch.nonzero(needed[j]).squeeze(1)
-            if len(sel):
-                probs.append(block.attention_probs(qk_s[j : j + 1, :, sel], qk_t[j : j + 1])[0])
+            if not len(sel):
+                continue
+            if running[j]:  # a running pair: its projections are at hand
+                r = int(slot[j])
+                at = sel if positions is None else positions[r, sel]
+                p_j = block.attention_probs(qk_s[r : r + 1, :, at], qk_t[r : r + 1], kt.row(r))[0]
+                if kt.order is not None:  # back to the full target (pruned points: 0)
+                    full = p_j.new_zeros((*p_j.shape[:2], x_t.shape[1]))
+                    p_j = full.index_copy(2, kt.order[r], p_j)  # padding has 0
+            else:  # a pair that stopped: project its frozen features
+                qk_j, _ = block.project(x_s[j : j + 1, sel])
+                qk_tj, _ = block.project(x_t[j : j + 1])
+                p_j = block.attention_probs(qk_j, qk_tj, _rows(keep_t, views == j))[0]
+            probs.append(p_j)
         probs = torch.cat(probs, 1)  # (H, K, T) in flat-row order
-        mixed = (probs[:, pos[sources]] * weights[None, :, :, None]).sum(2)  # (H, A, T)
+        mixed = 0
+        for k in range(sources.shape[1]):  # u itself, then its mate in each view
+            mixed = mixed + probs[:, pos[sources[:, k]]] * weights[None, :, k, None]  # (H, A, T)
         view = rows // n
         msg_s = msg_s.clone()
         for i in torch.unique(view).tolist():
             here = view == i
-            msg_s[slot[i]][:, rows[here] % n] = mixed[:, here] @ v_t[i]
-        m_s = block.to_out(merge_heads(msg_s))
-        m_t = block.to_out(merge_heads(msg_t))
-        new_s = block.update(_rows(x_s, active), m_s)
-        new_t = block.update(_rows(x_t, active), m_t)
-        return _put(x_s, active, new_s), _put(x_t, active, new_t)
+            dist = mixed[:, here]  # (H, R, T) over the full target
+            r = int(slot[i])
+            if kt.order is not None:  # restrict to the points in play in this copy
+                dist = dist[..., kt.order[r]]
+                if kt.mask is not None:
+                    dist = dist * kt.mask[r]
+                dist = dist / dist.sum(-1, keepdim=True).clamp(min=torch.finfo(dist.dtype).tiny)
+            u = rows[here] % n
+            at = u if positions is None else positions[r, u]
+            msg_s[r][:, at] = dist @ v_t[r]
+        new_s = block.update(xs, block.to_out(merge_heads(msg_s)))
+        new_t = block.update(xt, block.to_out(merge_heads(msg_t)))
+        return new_s, new_t
 
     def _empty(
         self, m: int, n: int, t: int, n_layers: int, device: torch.device, dtype: torch.dtype

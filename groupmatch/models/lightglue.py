@@ -421,6 +421,35 @@ def filter_matches(
     return torch.where(valid0, m0, -1), torch.where(valid1, m1, -1), mscores0, mscores1
 
 
+def keep_points(
+    assignment: MatchAssignment,
+    desc: torch.Tensor,
+    token: torch.Tensor | None,
+    mask: torch.Tensor | None,
+    width_confidence: float,
+    threshold: float,
+) -> torch.Tensor:
+    """Points (B, N) that survive width pruning: matchable (probability above
+    ``1 - width_confidence``), or not yet confident (``token`` (B, N) at most ``threshold``);
+    only real points (``mask`` (B, N)) survive."""
+    keep = assignment.get_matchability(desc) > 1 - width_confidence
+    if token is not None:
+        keep |= token <= threshold
+    return keep if mask is None else keep & mask
+
+
+def compact_order(keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Indices (B, K) that bring each row's kept points (``keep`` (B, N) bool) to the front, in
+    their original order, K the most any row keeps; and the mask (B, K) of the entries that are
+    kept points (None when every row keeps K)."""
+    counts = keep.sum(1)
+    k = int(counts.max()) if keep.shape[0] else 0
+    # A stable sort puts the kept points first, in their original order.
+    order = torch.sort((~keep).to(torch.uint8), dim=1, stable=True).indices[:, :k]
+    mask = torch.arange(k, device=keep.device)[None] < counts[:, None]
+    return order, None if bool(mask.all()) else mask
+
+
 _LEGACY_PREFIX = re.compile(r"^(self_attn|cross_attn)\.(\d+)\.")
 # Present in some official checkpoints but unused by the model.
 _UNUSED_KEYS = re.compile(r"^(log_assignment\.\d+\.r|confidence_thresholds)$")
@@ -684,11 +713,14 @@ class LightGlue(nn.Module):
         mask: torch.Tensor | None,
         i: int,
     ) -> torch.Tensor:
-        """Points (B, N) that survive pruning: matchable, or not yet confident."""
-        keep = assignment.get_matchability(desc) > 1 - self.conf["width_confidence"]
-        if token is not None:
-            keep |= token <= self.confidence_thresholds[i]
-        return keep if mask is None else keep & mask
+        return keep_points(
+            assignment,
+            desc,
+            token,
+            mask,
+            self.conf["width_confidence"],
+            self.confidence_thresholds[i],
+        )
 
     @staticmethod
     def _compact(
@@ -699,14 +731,11 @@ class LightGlue(nn.Module):
         if b == 1:
             sel = torch.where(keep[0])[0]
             return desc[:, sel], enc[..., sel, :], ind[:, sel], None
-        counts = keep.sum(1)
-        k = int(counts.max())
-        # Stable sort puts the kept points first, in their original order.
-        order = torch.sort((~keep).to(torch.uint8), dim=1, stable=True).indices[:, :k]
+        order, mask = compact_order(keep)
+        k = order.shape[1]
         desc = desc.gather(1, order[..., None].expand(-1, -1, desc.shape[-1]))
         enc = enc.gather(-2, order[None, :, None, :, None].expand(*enc.shape[:3], k, enc.shape[-1]))
-        mask = torch.arange(k, device=keep.device)[None] < counts[:, None]
-        return desc, enc, ind.gather(1, order), None if bool(mask.all()) else mask
+        return desc, enc, ind.gather(1, order), mask
 
     @staticmethod
     def _scatter_back(
