@@ -72,6 +72,7 @@ from .lightglue import (
     apply_rotary,
     compact_order,
     filter_matches,
+    gather_encoding,
     keep_points,
     key_mask,
     merge_heads,
@@ -468,12 +469,7 @@ class _Kept:
 
     def gather_enc(self, enc: torch.Tensor) -> torch.Tensor:
         """Rotary encodings (2, A, 1, N, Dh) -> (2, A, 1, K, Dh)."""
-        if self.order is None:
-            return enc
-        o = self.order
-        return enc.gather(
-            -2, o[None, :, None, :, None].expand(*enc.shape[:3], *o.shape[1:], enc.shape[-1])
-        )
+        return enc if self.order is None else gather_encoding(enc, self.order)
 
     def scatter(self, x: torch.Tensor, compact: torch.Tensor) -> torch.Tensor:
         """Full rows (A, N, ...) with the kept points replaced by ``compact`` (A, K, ...)."""

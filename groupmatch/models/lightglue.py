@@ -450,6 +450,12 @@ def compact_order(keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None
     return order, None if bool(mask.all()) else mask
 
 
+def gather_encoding(enc: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
+    """Rotary encodings (2, B, 1, N, Dh) of the points ``order`` (B, K): (2, B, 1, K, Dh)."""
+    k = order.shape[1]
+    return enc.gather(-2, order[None, :, None, :, None].expand(*enc.shape[:3], k, enc.shape[-1]))
+
+
 _LEGACY_PREFIX = re.compile(r"^(self_attn|cross_attn)\.(\d+)\.")
 # Present in some official checkpoints but unused by the model.
 _UNUSED_KEYS = re.compile(r"^(log_assignment\.\d+\.r|confidence_thresholds)$")
@@ -732,10 +738,8 @@ class LightGlue(nn.Module):
             sel = torch.where(keep[0])[0]
             return desc[:, sel], enc[..., sel, :], ind[:, sel], None
         order, mask = compact_order(keep)
-        k = order.shape[1]
         desc = desc.gather(1, order[..., None].expand(-1, -1, desc.shape[-1]))
-        enc = enc.gather(-2, order[None, :, None, :, None].expand(*enc.shape[:3], k, enc.shape[-1]))
-        return desc, enc, ind.gather(1, order), mask
+        return desc, gather_encoding(enc, order), ind.gather(1, order), mask
 
     @staticmethod
     def _scatter_back(
