@@ -9,8 +9,10 @@ LightGlue matcher. Repeats interleaved, medians reported; ``stop`` is the number
   ``adaptive`` (depth 0.95 and width 0.99, the defaults the pipeline matches pairs with: the
   baseline the ratios are taken against);
 - CoMatcher ``full``: untrained, adaptive depth off (all 9 layers);
-- CoMatcher ``adaptive``: the default (adaptive depth, correlation on, zero gates, so Source and
-  Target Cross are skipped);
+- CoMatcher ``adaptive``: the default (adaptive depth and width, correlation on, zero gates, so
+  Source and Target Cross are skipped);
+- CoMatcher ``no correlation``: the same with the correlation off (then it is pairwise adaptive
+  LightGlue in one pass);
 - CoMatcher ``gated``: adaptive with random non-zero gates, so Source and Target Cross run: the
   cost of a trained model.
 
@@ -74,6 +76,7 @@ def main() -> None:
     adaptive_lg = LightGlue().eval()
     full = CoMatcher(NO_ADAPT).eval()
     untrained = CoMatcher().eval()
+    uncorrelated = CoMatcher(correlation=False).eval()
     gated = CoMatcher().eval()
     torch.manual_seed(0)
     with torch.no_grad():
@@ -84,9 +87,9 @@ def main() -> None:
     print(
         "| points | M | LightGlue full ms/pair | LightGlue adaptive ms/pair (stop) | "
         "CoMatcher full ms/pair | ratio | CoMatcher adaptive ms/pair (stop) | ratio | "
-        "CoMatcher gated ms/pair (stop) | ratio |"
+        "CoMatcher no correlation ms/pair | ratio | CoMatcher gated ms/pair (stop) | ratio |"
     )
-    print("|" + "---|" * 10)
+    print("|" + "---|" * 12)
     for n in args.points:
         feats = [top(f, n) for f in all_feats]
         for m in args.sources:
@@ -99,6 +102,7 @@ def main() -> None:
                 "lg_adaptive": lambda singles=singles: [adaptive_lg(d) for d in singles],
                 "full": lambda group=group: [full(group)],
                 "adaptive": lambda group=group: [untrained(group)],
+                "no_correlation": lambda group=group: [uncorrelated(group)],
                 "gated": lambda group=group: [gated(group)],
             }
             times = {k: [] for k in runs}
@@ -117,8 +121,8 @@ def main() -> None:
             ms = {k: 1e3 * statistics.median(v) / m for k, v in times.items()}
             base = ms["lg_adaptive"]
             cells = [f"{ms['lg_full']:.0f}", f"{base:.0f} ({stops['lg_adaptive']:.1f})"]
-            for key in ("full", "adaptive", "gated"):
-                stop = "" if key == "full" else f" ({stops[key]:.1f})"
+            for key in ("full", "adaptive", "no_correlation", "gated"):
+                stop = "" if key in ("full", "no_correlation") else f" ({stops[key]:.1f})"
                 cells += [f"{ms[key]:.0f}{stop}", f"{ms[key] / base:.2f}x"]
             print(f"| {n} | {m} | " + " | ".join(cells) + " |", flush=True)
 

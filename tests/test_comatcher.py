@@ -403,6 +403,15 @@ def test_pruning_with_gates_and_correlation(group):
     kept_s, kept_t = pred["kept_s"], pred["kept_t"]
     assert (~kept_s & data["mask_s"]).any() and (~kept_t).any()
     assert (pred["matches0"][~kept_s] == -1).all() and (pred["matches1"][~kept_t] == -1).all()
+    # Out of play in the log assignment: -inf, and surely unmatched (log 0) in the dustbin.
+    log = pred["log_assignment"]
+    for k in range(len(sources)):
+        gone_s, gone_t = ~kept_s[k], ~kept_t[k]
+        assert torch.isinf(log[k, :-1, :-1][gone_s]).all()
+        assert torch.isinf(log[k, :-1, :-1][:, gone_t]).all()
+        assert (log[k, :-1, -1][gone_s] == 0).all() and (log[k, -1, :-1][gone_t] == 0).all()
+        inner = log[k, :-1, :-1][kept_s[k]][:, kept_t[k]]
+        assert torch.isfinite(inner).all() and (log[k, :-1, -1][kept_s[k]] < 0).all()
     # Pruning removes the unmatchable: most matches survive it.
     same = (pred["matches0"] == unpruned["matches0"]) & (unpruned["matches0"] > -1)
     assert same.sum() >= 0.9 * (unpruned["matches0"] > -1).sum()

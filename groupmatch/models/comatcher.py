@@ -442,6 +442,103 @@ def _full_keep(keep: torch.Tensor | None, shape, device) -> torch.Tensor:
     return torch.ones(shape, dtype=torch.bool, device=device) if keep is None else keep
 
 
+def _pair_index(full: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
+    """Indices (A,) of the running pairs."""
+    rows = torch.arange(full.shape[0], device=full.device)
+    return rows if active is None else rows[active]
+
+
+def _per_pair(x: torch.Tensor) -> bool:
+    """Run the two-view blocks pair by pair, on each pair's real points only? On the CPU, yes:
+    batching the pairs saves nothing there, and its padding, masks and larger working set made a
+    pass about 10% slower than LightGlue on each pair (1024 points, M = 3). Batched elsewhere."""
+    return x.device.type == "cpu" and x.shape[0] > 0
+
+
+def _counts(mask: torch.Tensor | None, a: int, k: int) -> list[int]:
+    """Real entries per row; gathered and padded rows hold them first."""
+    return [k] * a if mask is None else mask.sum(1).tolist()
+
+
+def _self_attn_per_pair(
+    block, x: torch.Tensor, enc: torch.Tensor, mask: torch.Tensor | None
+) -> torch.Tensor:
+    """LightGlue's self-attention block on x (A, K, D) with encodings (2, A, 1, K, Dh) and the
+    mask (A, K) of real entries; padded entries keep their input."""
+    if not _per_pair(x):
+        return block(x, enc, mask)
+    out = x.clone()
+    for a, c in enumerate(_counts(mask, *x.shape[:2])):
+        out[a, :c] = block(x[a : a + 1, :c], enc[:, a : a + 1, :, :c])[0]
+    return out
+
+
+def _cross_attn_per_pair(
+    block, xs: torch.Tensor, xt: torch.Tensor, ms: torch.Tensor | None, mt: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """LightGlue's cross-attention block between xs (A, K, D) and xt (A, Kt, D), masks of real
+    entries (A, K), (A, Kt); padded entries keep their input."""
+    if not _per_pair(xs):
+        return block(xs, xt, ms, mt)
+    out_s, out_t = xs.clone(), xt.clone()
+    pairs = zip(_counts(ms, *xs.shape[:2]), _counts(mt, *xt.shape[:2]), strict=True)
+    for a, (cs, ct) in enumerate(pairs):
+        new_s, new_t = block(xs[a : a + 1, :cs], xt[a : a + 1, :ct])
+        out_s[a, :cs], out_t[a, :ct] = new_s[0], new_t[0]
+    return out_s, out_t
+
+
+def _attention_per_pair(
+    attn, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mq: torch.Tensor | None, mk
+) -> torch.Tensor:
+    """Fused attention (A, H, Kq, Dh) of q (A, H, Kq, Dh) over k, v (A, H, Kk, Dh) with the
+    masks of real queries (A, Kq) and keys (A, Kk); padded queries get zero messages."""
+    if not _per_pair(q):
+        return attn(q, k, v, key_mask(mk), scale=1.0)
+    out = q.new_zeros((*q.shape[:-1], v.shape[-1]))
+    counts_q, counts_k = _counts(mq, q.shape[0], q.shape[2]), _counts(mk, k.shape[0], k.shape[2])
+    for a, (cq, ck) in enumerate(zip(counts_q, counts_k, strict=True)):
+        out[a, :, :cq] = attn(
+            q[a : a + 1, :, :cq], k[a : a + 1, :, :ck], v[a : a + 1, :, :ck], None, scale=1.0
+        )[0]
+    return out
+
+
+def _expand_assignment(
+    part: torch.Tensor,
+    order_s: torch.Tensor | None,
+    order_t: torch.Tensor | None,
+    mask_s: torch.Tensor | None,
+    mask_t: torch.Tensor | None,
+    n: int,
+    t: int,
+) -> torch.Tensor:
+    """Log assignments (B, K+1, Kt+1) over gathered points -> (B, N+1, T+1) over all points:
+    ``order_s`` (B, K), ``order_t`` (B, Kt) the original indices (None: the identity), masks
+    (B, K), (B, Kt) of the real gathered entries. A point not in play is -inf, and 0 (surely
+    unmatched) in the dustbin."""
+    if mask_s is not None:
+        part = part.clone()
+        part[:, :-1, -1] = part[:, :-1, -1].masked_fill(~mask_s, 0)
+    if mask_t is not None:
+        part = part if mask_s is not None else part.clone()
+        part[:, -1, :-1] = part[:, -1, :-1].masked_fill(~mask_t, 0)
+    b, k1, kt1 = part.shape
+    device = part.device
+    if order_s is None:
+        order_s = torch.arange(n, device=device).expand(b, n)
+    if order_t is None:
+        order_t = torch.arange(t, device=device).expand(b, t)
+    rows = torch.cat([order_s, torch.full((b, 1), n, device=device, dtype=order_s.dtype)], 1)
+    cols = torch.cat([order_t, torch.full((b, 1), t, device=device, dtype=order_t.dtype)], 1)
+    full = part.new_full((b, n + 1, t + 1), -float("inf"))
+    full[:, :n, t] = 0
+    full[:, n, :t] = 0
+    batch = torch.arange(b, device=device)[:, None, None]
+    full[batch, rows[:, :, None], cols[:, None, :]] = part
+    return full
+
+
 class _Kept:
     """The points still in play in the running pairs (width pruning), gathered to the front.
 
@@ -480,6 +577,34 @@ class _Kept:
             real = self.mask.reshape(*self.mask.shape, *(1,) * (x.dim() - 2))
             compact = torch.where(real, compact, x.gather(1, idx))
         return x.scatter(1, idx, compact)
+
+    def take(self, full: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor:
+        """The running pairs' (``active`` (M,) bool or None) points in play of ``full`` (M, N,
+        ...): (A, K, ...)."""
+        if self.order is None:
+            return _rows(full, active)
+        return full[_pair_index(full, active)[:, None], self.order]
+
+    def put(
+        self, full: torch.Tensor, active: torch.Tensor | None, compact: torch.Tensor
+    ) -> torch.Tensor:
+        """``full`` (M, N, ...) with the running pairs' points in play set to ``compact`` (A, K,
+        ...). In place when no gradient is recorded (inference), else out of place."""
+        if torch.is_grad_enabled():
+            return _put(full, active, self.scatter(_rows(full, active), compact))
+        if self.order is None and active is None:
+            return compact
+        if full.stride(0) == 0:  # the target copies start as one expanded tensor
+            full = full.contiguous()
+        rows = _pair_index(full, active)
+        if self.order is None:
+            full[rows] = compact
+        elif self.mask is None:
+            full[rows[:, None], self.order] = compact
+        else:
+            rows = rows[:, None].expand_as(self.order)[self.mask]
+            full[rows, self.order[self.mask]] = compact[self.mask]
+        return full
 
     def row(self, r: int) -> torch.Tensor | None:
         """The mask (1, K) of compact row ``r``, or None."""
@@ -636,6 +761,8 @@ class CoMatcher(nn.Module):
         )
         enc_t = lg.posenc(kpts_t_n).expand(-1, m, -1, -1, -1)
         x_s = lg.input_proj(desc_s.detach().contiguous())
+        if x_s.data_ptr() == desc_s.data_ptr():  # identity projection: updates must not alias
+            x_s = x_s.clone()
         x_t = lg.input_proj(desc_t.detach().contiguous())[None].expand(m, -1, -1)
         multiview = self.conf["multiview"] and m > 1
         correlation = self.conf["correlation"] and m > 1 and bool((mates >= 0).any())
@@ -658,24 +785,29 @@ class CoMatcher(nn.Module):
             layer = lg.transformers[i]
             # The running pairs' points in play, gathered (a no-op until something is pruned).
             ks, kt = _Kept(_rows(keep_s, active), pruned), _Kept(_rows(keep_t, active), pruned)
-            xs = layer.self_attn(
-                ks.gather(_rows(x_s, active)), ks.gather_enc(_rows_enc(enc_s, active)), ks.mask
+            xs = _self_attn_per_pair(
+                layer.self_attn,
+                ks.take(x_s, active),
+                ks.gather_enc(_rows_enc(enc_s, active)),
+                ks.mask,
             )
-            xt = layer.self_attn(
-                kt.gather(_rows(x_t, active)), kt.gather_enc(_rows_enc(enc_t, active)), kt.mask
+            xt = _self_attn_per_pair(
+                layer.self_attn,
+                kt.take(x_t, active),
+                kt.gather_enc(_rows_enc(enc_t, active)),
+                kt.mask,
             )
             sc, tc = self.source_cross[i], self.target_cross[i]
             skip = self.conf["skip_zero_gates"]
             run_sc = multiview and not (skip and sc.is_identity())
             run_tc = multiview and not (skip and tc.is_identity())
             if run_sc or run_tc:
-                x_s = _put(x_s, active, ks.scatter(_rows(x_s, active), xs))
-                x_t = _put(x_t, active, kt.scatter(_rows(x_t, active), xt))
+                x_s, x_t = ks.put(x_s, active, xs), kt.put(x_t, active, xt)
                 if run_sc:
                     x_s = sc(x_s, enc_s, keep_s, mates, geometric, active)
                 if run_tc:
                     x_t = tc(x_t, active, keep_t)
-                xs, xt = ks.gather(_rows(x_s, active)), kt.gather(_rows(x_t, active))
+                xs, xt = ks.take(x_s, active), kt.take(x_t, active)
             affected, layer_mates, layer_has = None, mates, has_mate
             if correlation and i > 0:
                 if pruned:  # a pruned mate has no attention distribution to lend
@@ -691,24 +823,22 @@ class CoMatcher(nn.Module):
                     affected &= active[:, None]
                 affected = affected if bool(affected.any()) else None
             if affected is None:
-                xs, xt = layer.cross_attn(xs, xt, ks.mask, kt.mask)
+                xs, xt = _cross_attn_per_pair(layer.cross_attn, xs, xt, ks.mask, kt.mask)
             else:
                 # the mates' distributions need every pair's current features
-                x_s = _put(x_s, active, ks.scatter(_rows(x_s, active), xs))
-                x_t = _put(x_t, active, kt.scatter(_rows(x_t, active), xt))
+                x_s, x_t = ks.put(x_s, active, xs), kt.put(x_t, active, xt)
                 xs, xt = self._correlated_cross(
                     layer.cross_attn, x_s, x_t, xs, xt, ks, kt, keep_t, layer_mates, conf_now,
                     affected, active,
                 )  # fmt: skip
-            x_s = _put(x_s, active, ks.scatter(_rows(x_s, active), xs))
-            x_t = _put(x_t, active, kt.scatter(_rows(x_t, active), xt))
+            x_s, x_t = ks.put(x_s, active, xs), kt.put(x_t, active, xt)
             if i == n_layers - 1:
                 break
             head = lg.token_confidence[i].token
             token_s = head(xs.detach()).squeeze(-1)  # (A, K) of the points in play
             if conf_now is None:
                 conf_now = x_s.new_zeros((m, n))
-            conf_now = _put(conf_now, active, ks.scatter(_rows(conf_now, active), token_s))
+            conf_now = ks.put(conf_now, active, token_s)
             confidences.append(
                 conf_now if active is None else conf_now.masked_fill(~active[:, None], torch.nan)
             )
@@ -725,7 +855,7 @@ class CoMatcher(nn.Module):
             if bool(done.any()):
                 finished = running.clone()
                 finished[running] = done
-                scores = self._store_scores(scores, finished, i, x_s, x_t, keep_s, keep_t)
+                scores = self._store_scores(scores, finished, i, xs, xt, ks, kt, done, (m, n, t))
                 stops[finished] = i + 1
                 active = running & ~finished
                 if not bool(active.any()):
@@ -746,8 +876,12 @@ class CoMatcher(nn.Module):
                 keep_t = _put_keep(keep_t, running, new_t, (m, t))
                 pruned = True
         if active is None or bool(active.any()):
+            # the last layer ran (the loop broke there): xs, xt, ks, kt are its running pairs
             running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
-            scores = self._store_scores(scores, running, n_layers - 1, x_s, x_t, keep_s, keep_t)
+            every = torch.ones(xs.shape[0], dtype=torch.bool, device=device)
+            scores = self._store_scores(
+                scores, running, n_layers - 1, xs, xt, ks, kt, every, (m, n, t)
+            )
 
         m0, m1, ms0, ms1 = filter_matches(scores, self.conf["filter_threshold"])
         if mask_s is not None:
@@ -776,20 +910,34 @@ class CoMatcher(nn.Module):
         scores: torch.Tensor | None,
         pairs: torch.Tensor,
         layer: int,
-        x_s: torch.Tensor,
-        x_t: torch.Tensor,
-        keep_s: torch.Tensor | None,
-        keep_t: torch.Tensor | None,
+        xs: torch.Tensor,
+        xt: torch.Tensor,
+        ks: _Kept,
+        kt: _Kept,
+        sel: torch.Tensor,
+        shape: tuple[int, int, int],
     ) -> torch.Tensor:
         """Log assignments (M, N+1, T+1) with the rows of ``pairs`` (M,) bool from the match
-        head of ``layer``, over the points in play (``keep_s`` (M, N), ``keep_t`` (M, T) or
-        None: all); pruned points are -inf, like padding."""
+        head of ``layer``, given the running pairs' points in play xs (A, K, D), xt (A, Kt, D)
+        (``ks``, ``kt``), of which ``sel`` (A,) bool are those pairs. Computed over the points
+        in play only, as LightGlue does; a point out of play is -inf, unmatched with log 0."""
+        m, n, t = shape
         head = self.lightglue.log_assignment[layer]
+        part = head.scores(xs[sel], xt[sel], _rows(ks.mask, sel), _rows(kt.mask, sel))
+        if ks.order is not None or kt.order is not None:
+            part = _expand_assignment(
+                part,
+                _rows(ks.order, sel),
+                _rows(kt.order, sel),
+                _rows(ks.mask, sel),
+                _rows(kt.mask, sel),
+                n,
+                t,
+            )
         if scores is None and bool(pairs.all()):
-            return head.scores(x_s, x_t, keep_s, keep_t)
-        part = head.scores(x_s[pairs], x_t[pairs], _rows(keep_s, pairs), _rows(keep_t, pairs))
+            return part
         if scores is None:
-            scores = part.new_zeros((x_s.shape[0], *part.shape[1:]))
+            scores = part.new_zeros((m, n + 1, t + 1))
         scores[pairs] = part
         return scores
 
@@ -832,16 +980,20 @@ class CoMatcher(nn.Module):
         m, n, _ = x_s.shape
         qk_s, v_s = block.project(xs)
         qk_t, v_t = block.project(xt)
-        msg_s = block.inner_attn(qk_s, qk_t, v_t, key_mask(kt.mask), scale=1.0)  # (A, H, K, Dh)
-        msg_t = block.inner_attn(qk_t, qk_s, v_s, key_mask(ks.mask), scale=1.0)
+        msg_s = _attention_per_pair(block.inner_attn, qk_s, qk_t, v_t, ks.mask, kt.mask)
+        msg_t = _attention_per_pair(block.inner_attn, qk_t, qk_s, v_s, kt.mask, ks.mask)
         views = torch.arange(m, device=x_s.device)
         slot = views if active is None else torch.cumsum(active, 0) - 1  # pair -> row of xs
 
+        # alpha'_u = c_u alpha_u + sum_v w_v alpha_v: u's own term is its fused message, so only
+        # the mates' distributions are computed.
         rows, sources, weights = correlation_weights(conf, mates, affected)
+        c_u, mate_rows, mate_w = weights[:, 0], sources[:, 1:], weights[:, 1:]  # (A,), (A, M)
+        is_mate = mate_w > 0
         needed = torch.zeros(m * n, dtype=torch.bool, device=x_s.device)
-        needed[sources.reshape(-1)] = True
+        needed[mate_rows[is_mate]] = True
         needed = needed.reshape(m, n)
-        pos = torch.full((m * n,), -1, dtype=torch.long, device=x_s.device)
+        pos = torch.zeros(m * n, dtype=torch.long, device=x_s.device)  # 0 where the weight is 0
         pos[needed.reshape(-1)] = torch.arange(int(needed.sum()), device=x_s.device)
         positions = ks.positions(n)
         running = torch.ones(m, dtype=torch.bool) if active is None else active.cpu()
@@ -863,23 +1015,38 @@ class CoMatcher(nn.Module):
                 p_j = block.attention_probs(qk_j, qk_tj, _rows(keep_t, views == j))[0]
             probs.append(p_j)
         probs = torch.cat(probs, 1)  # (H, K, T) in flat-row order
-        mixed = 0
-        for k in range(sources.shape[1]):  # u itself, then its mate in each view
-            mixed = mixed + probs[:, pos[sources[:, k]]] * weights[None, :, k, None]  # (H, A, T)
+        h, k, t = probs.shape
+        # sum_v w_v alpha_v (A, H, T) over the full target, as a sparse (A, K) weight matrix
+        # times the distributions (a few mates per row: 2-3x faster than gathering them)
+        a = len(rows)
+        which = torch.arange(a, device=x_s.device)[:, None].expand_as(mate_rows)[is_mate]
+        weight = torch.sparse_coo_tensor(
+            torch.stack([which, pos[mate_rows[is_mate]]]),
+            mate_w[is_mate],
+            (a, k),
+            check_invariants=False,
+        ).coalesce()
+        flat = probs.transpose(0, 1).reshape(k, h * t)
+        borrowed = torch.sparse.mm(weight, flat).reshape(a, h, t)
         view = rows // n
         msg_s = msg_s.clone()
         for i in torch.unique(view).tolist():
             here = view == i
-            dist = mixed[:, here]  # (H, R, T) over the full target
+            dist = borrowed[here].transpose(0, 1)  # (H, R, T)
             r = int(slot[i])
-            if kt.order is not None:  # restrict to the points in play in this copy
-                dist = dist[..., kt.order[r]]
-                if kt.mask is not None:
-                    dist = dist * kt.mask[r]
-                dist = dist / dist.sum(-1, keepdim=True).clamp(min=torch.finfo(dist.dtype).tiny)
             u = rows[here] % n
             at = u if positions is None else positions[r, u]
-            msg_s[r][:, at] = dist @ v_t[r]
+            own = c_u[here][None, :, None]  # (1, R, 1)
+            if kt.order is None:
+                msg_s[r][:, at] = own * msg_s[r][:, at] + dist @ v_t[r]
+                continue
+            # Restricted to the points in play in this copy and renormalised: alpha_u has mass 1
+            # there, the borrowed part its share of sum_v w_v = 1 - c_u.
+            dist = dist[..., kt.order[r]]
+            if kt.mask is not None:
+                dist = dist * kt.mask[r]
+            total = (own + dist.sum(-1, keepdim=True)).clamp(min=torch.finfo(dist.dtype).tiny)
+            msg_s[r][:, at] = (own * msg_s[r][:, at] + dist @ v_t[r]) / total
         new_s = block.update(xs, block.to_out(merge_heads(msg_s)))
         new_t = block.update(xt, block.to_out(merge_heads(msg_t)))
         return new_s, new_t
