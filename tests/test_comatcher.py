@@ -417,6 +417,27 @@ def test_pruning_with_gates_and_correlation(group):
     assert same.sum() >= 0.9 * (unpruned["matches0"] > -1).sum()
 
 
+def test_batched_pass_equals_pair_by_pair(group, monkeypatch):
+    """On the CPU inference runs the two-view blocks pair by pair; the batched, masked path that
+    other devices use gives the same matches (pruning, correlation and gates on)."""
+    import groupmatch.models.comatcher as comatcher
+
+    data = group_inputs(group["target"], group["sources"], group["tracks"])
+    model = CoMatcher(theta=(0.95, 0.99)).eval()
+    set_gates(model, 0.1)
+    per_pair = run(model, data)
+    monkeypatch.setattr(comatcher, "_per_pair", lambda x: False)
+    batched = run(model, data)
+    assert torch.equal(per_pair["stops"], batched["stops"])
+    assert torch.equal(per_pair["kept_s"], batched["kept_s"])
+    same = per_pair["matches0"] == batched["matches0"]
+    assert same.all()
+    # float32: masked attention over padded batches rounds differently from exact subsets
+    torch.testing.assert_close(
+        per_pair["matching_scores0"], batched["matching_scores0"], atol=1e-4, rtol=0
+    )
+
+
 def test_source_cross_geometric_constraint():
     torch.manual_seed(0)
     m, n, d = 3, 12, 32

@@ -449,10 +449,11 @@ def _pair_index(full: torch.Tensor, active: torch.Tensor | None) -> torch.Tensor
 
 
 def _per_pair(x: torch.Tensor) -> bool:
-    """Run the two-view blocks pair by pair, on each pair's real points only? On the CPU, yes:
-    batching the pairs saves nothing there, and its padding, masks and larger working set made a
-    pass about 10% slower than LightGlue on each pair (1024 points, M = 3). Batched elsewhere."""
-    return x.device.type == "cpu" and x.shape[0] > 0
+    """Run the two-view blocks pair by pair, on each pair's real points only? In inference on
+    the CPU, yes: batching the pairs saves nothing there, and its padding, masks and larger
+    working set made a pass about 10% slower than LightGlue on each pair (1024 points, M = 3).
+    Batched on other devices and in training (whose per-layer hooks see whole batches)."""
+    return x.device.type == "cpu" and x.shape[0] > 0 and not torch.is_grad_enabled()
 
 
 def _counts(mask: torch.Tensor | None, a: int, k: int) -> list[int]:
