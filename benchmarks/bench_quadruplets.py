@@ -20,9 +20,10 @@ same depth setting (all layers, or adaptive depth).
 
 Methods: LightGlue pairwise with all layers and with its default adaptivity (depth 0.95, width
 0.99, as the pipeline matches pairs); CoMatcher untrained (zero gates: Source/Target Cross are the
-identity, correlation on) with all layers and with its default adaptive depth. CoMatcher's
-correlation defaults (``theta`` "lightglue", ``confident_mates`` off) were picked on the ``tune``
-split as the setting whose smallest AUC@5 difference to LightGlue over the tuning sets was largest.
+identity, correlation on) with all layers and with its default adaptivity. CoMatcher's
+correlation defaults (``theta`` rising from 0.8 to 0.95, ``confident_mates`` off) were picked on
+the ``tune`` split as the setting whose smallest AUC@5 difference to LightGlue over the tuning sets
+was largest.
 ``--comatcher`` replaces the CoMatcher rows by the given configurations (JSON objects over the
 defaults), e.g. for a theta sweep. Features, tracks and LightGlue's matches are cached under
 ``--cache`` (delete it after changing those stages).

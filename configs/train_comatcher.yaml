@@ -21,6 +21,7 @@ model:
   multiview: true
   geometric: true
   correlation: true
+  theta: lightglue                 # the shipped weights were trained with this schedule
   train_trunk: false               # LightGlue trunk frozen (its match heads included)
   train_confidence: false          # LightGlue's token-confidence heads (not in the shipped file)
 optim:

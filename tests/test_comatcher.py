@@ -578,7 +578,8 @@ def test_multiview_state_dict_round_trip(tmp_path):
 def test_conf_checks():
     assert theta_schedule((0.5, 0.9), 9) == pytest.approx([0.0, *np.linspace(0.5, 0.9, 8)])
     assert theta_schedule([0.1] * 8, 9)[1:] == [0.1] * 8
-    model = CoMatcher()  # default: LightGlue's threshold of the head that scored the points
+    assert CoMatcher().theta == pytest.approx([0.0, *np.linspace(0.8, 0.95, 8)])  # rising
+    model = CoMatcher(theta="lightglue")  # LightGlue's threshold of the head that scored them
     assert model.theta[1:] == pytest.approx(model.lightglue.confidence_thresholds[:8])
     assert model.theta[1] == pytest.approx(0.9) and 0.8 < model.theta[8] < 0.81
     with pytest.raises(GroupmatchError, match="theta"):

@@ -22,11 +22,13 @@ model reproduces LightGlue pair by pair (with the same depth and width adaptivit
 
 Confidences: after each layer ``l < L - 1`` LightGlue's ``token_confidence[l]`` scores every point;
 the source points' values drive the correlation of layer ``l + 1`` (the head was trained on that
-layer's input). The paper gives no thresholds ``theta``; the default is LightGlue's own threshold
-for that head (0.9 at layer 1 down to 0.8: "unsure" means what LightGlue's early stop means), chosen
-over linear schedules on the tuning split of ``benchmarks/bench_quadruplets.py``. With
-``confident_mates`` a point only borrows from mates more confident than itself (off by default:
-no better on that split).
+layer's input). The paper gives no values for the thresholds ``theta``, only that they rise in
+later layers; the default rises linearly from 0.8 at layer 1 to 0.95 at layer L-1, chosen on the
+tuning split of ``benchmarks/bench_quadruplets.py`` (the schedule whose smallest AUC@5 difference
+to LightGlue over the tuning sets is largest) among constant, falling and rising schedules;
+``"lightglue"`` uses LightGlue's own threshold of each head (0.9 falling to 0.8), the default
+before point pruning. With ``confident_mates`` a point only borrows from mates more confident
+than itself (off by default: no better on that split).
 
 Adaptive depth (``depth_confidence``, inference only: eval mode with gradients disabled): after
 layer ``l < L - 1``, LightGlue's stopping rule (more than ``depth_confidence`` of the points of the
@@ -639,9 +641,9 @@ class CoMatcher(nn.Module):
         "multiview": True,  # Source Cross and Target Cross
         "geometric": True,  # track-mate constraint in Source Cross
         "correlation": True,  # multi-view feature correlation in the two-view cross-attention
-        # Per-layer correlation threshold: "lightglue" (LightGlue's confidence threshold of the
-        # head that scored the points, 0.9 -> 0.8), (start, end) over layers 1..L-1, or L-1 values
-        "theta": "lightglue",
+        # Per-layer correlation threshold: (start, end) linear over layers 1..L-1, L-1 values,
+        # or "lightglue" (LightGlue's confidence threshold of the head that scored the points)
+        "theta": (0.8, 0.95),
         "confident_mates": False,  # correlation only borrows from more confident mates
         "depth_confidence": 0.95,  # adaptive depth in inference (as LightGlue's), -1 disables
         "width_confidence": 0.99,  # point pruning in inference (as LightGlue's), -1 disables
