@@ -438,6 +438,29 @@ def test_batched_pass_equals_pair_by_pair(group, monkeypatch):
     )
 
 
+def test_outputs_do_not_depend_on_the_thread_count(group):
+    """Byte-identical matches and scores with 1 and 2 threads (pruning leaves point counts for
+    which torch's matrix-vector kernel rounds differently per thread count; the heads avoid it)."""
+    data = group_inputs(group["target"], group["sources"], group["tracks"])
+    model = CoMatcher().eval()
+    lightglue = LightGlue().eval()
+    source, target = group["sources"][1], group["target"]
+    results = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        try:
+            pred = run(model, data)
+            ref = lightglue_pair(lightglue, source, target, torch.float32)
+        finally:
+            torch.set_num_threads(1)
+        results.append((pred, ref))
+    (a, ra), (b, rb) = results
+    assert not a["kept_s"][:, :200].all()  # pruning happened
+    for key in ("matches0", "matching_scores0", "matching_scores1", "stops", "kept_s"):
+        assert torch.equal(a[key], b[key]), key
+    assert torch.equal(ra["matching_scores0"], rb["matching_scores0"])
+
+
 def test_source_cross_geometric_constraint():
     torch.manual_seed(0)
     m, n, d = 3, 12, 32

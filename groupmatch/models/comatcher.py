@@ -507,6 +507,30 @@ def _attention_per_pair(
     return out
 
 
+def _scores_per_pair(
+    head, xs: torch.Tensor, xt: torch.Tensor, ms: torch.Tensor | None, mt: torch.Tensor | None
+) -> torch.Tensor:
+    """A match head's log assignments (A, K+1, Kt+1) of xs (A, K, D) against xt (A, Kt, D) with
+    the masks of real entries; padded entries are -inf, and 0 in the dustbin. Pair by pair on
+    the real points where :func:`_per_pair` says so: the batched, masked products round
+    differently with the number of threads, which the outputs must not depend on."""
+    if not _per_pair(xs):
+        return head.scores(xs, xt, ms, mt)
+    a, k = xs.shape[:2]
+    kt = xt.shape[1]
+    out = xs.new_full((a, k + 1, kt + 1), -float("inf"))
+    out[:, :k, kt] = 0
+    out[:, k, :kt] = 0
+    out[:, k, kt] = 0
+    pairs = zip(_counts(ms, a, k), _counts(mt, a, kt), strict=True)
+    for i, (cs, ct) in enumerate(pairs):
+        part = head.scores(xs[i : i + 1, :cs], xt[i : i + 1, :ct])[0]
+        out[i, :cs, :ct] = part[:cs, :ct]
+        out[i, :cs, kt] = part[:cs, ct]
+        out[i, k, :ct] = part[cs, :ct]
+    return out
+
+
 def _expand_assignment(
     part: torch.Tensor,
     order_s: torch.Tensor | None,
@@ -837,8 +861,8 @@ class CoMatcher(nn.Module):
             x_s, x_t = ks.put(x_s, active, xs), kt.put(x_t, active, xt)
             if i == n_layers - 1:
                 break
-            head = lg.token_confidence[i].token
-            token_s = head(xs.detach()).squeeze(-1)  # (A, K) of the points in play
+            head = lg.token_confidence[i]
+            token_s = head.score(xs)  # (A, K) of the points in play
             if conf_now is None:
                 conf_now = x_s.new_zeros((m, n))
             conf_now = ks.put(conf_now, active, token_s)
@@ -847,7 +871,7 @@ class CoMatcher(nn.Module):
             )
             if not (adaptive or prune):
                 continue
-            token_t = head(xt.detach()).squeeze(-1) if adaptive else None
+            token_t = head.score(xt) if adaptive else None
             th = lg.confidence_thresholds[i]
             running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
             done = torch.zeros(token_s.shape[0], dtype=torch.bool, device=device)
@@ -926,7 +950,7 @@ class CoMatcher(nn.Module):
         in play only, as LightGlue does; a point out of play is -inf, unmatched with log 0."""
         m, n, t = shape
         head = self.lightglue.log_assignment[layer]
-        part = head.scores(xs[sel], xt[sel], _rows(ks.mask, sel), _rows(kt.mask, sel))
+        part = _scores_per_pair(head, xs[sel], xt[sel], _rows(ks.mask, sel), _rows(kt.mask, sel))
         if ks.order is not None or kt.order is not None:
             part = _expand_assignment(
                 part,

@@ -338,6 +338,14 @@ def log_double_softmax(
     return scores
 
 
+def project_to_scalar(linear: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``linear(x)`` for a Linear(D, 1): x (..., D) -> (..., 1). A product and a sum over the
+    last dimension: the same values with any number of threads, which the matrix-vector kernel
+    behind ``linear`` does not guarantee (it changed matchabilities, hence pruning and scores,
+    for some point counts between 1 and 2 threads)."""
+    return (x * linear.weight[0]).sum(-1, keepdim=True) + linear.bias
+
+
 class MatchAssignment(nn.Module):
     """Final projection, similarity and matchability of one layer's descriptors."""
 
@@ -372,12 +380,13 @@ class MatchAssignment(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(log assignment (B, M+1, N+1), similarity (B, M, N))."""
         sim = self.similarity(desc0, desc1)
-        z0, z1 = self.matchability(desc0), self.matchability(desc1)
+        z0 = project_to_scalar(self.matchability, desc0)
+        z1 = project_to_scalar(self.matchability, desc1)
         return log_double_softmax(sim, z0, z1, mask0, mask1), sim
 
     def get_matchability(self, desc: torch.Tensor) -> torch.Tensor:
         """Probability (B, N) that each point has a match."""
-        return torch.sigmoid(self.matchability(desc)).squeeze(-1)
+        return torch.sigmoid(project_to_scalar(self.matchability, desc)).squeeze(-1)
 
 
 class TokenConfidence(nn.Module):
@@ -391,10 +400,11 @@ class TokenConfidence(nn.Module):
         self, desc0: torch.Tensor, desc1: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, M, D), (B, N, D) -> confidences (B, M), (B, N)."""
-        return (
-            self.token(desc0.detach()).squeeze(-1),
-            self.token(desc1.detach()).squeeze(-1),
-        )
+        return self.score(desc0), self.score(desc1)
+
+    def score(self, desc: torch.Tensor) -> torch.Tensor:
+        """(B, N, D) -> confidences (B, N), without gradient to the descriptors."""
+        return torch.sigmoid(project_to_scalar(self.token[0], desc.detach())).squeeze(-1)
 
 
 def filter_matches(
