@@ -348,7 +348,17 @@ def test_correlated_cross_attention_over_pruned_points(group):
     ks, kt = _Kept(keep_s, True), _Kept(keep_t, True)
     with torch.no_grad():
         got_s, got_t = CoMatcher._correlated_cross(
-            block, x_s, x_t, ks.gather(x_s), kt.gather(x_t), ks, kt, keep_t, mates, conf, affected
+            block,
+            x_s,
+            x_t,
+            ks.take(x_s, None),
+            kt.take(x_t, None),
+            ks,
+            kt,
+            keep_t,
+            mates,
+            conf,
+            affected,
         )
         qk_s, _ = block.project(x_s)
         qk_t, v_t = block.project(x_t)
@@ -358,9 +368,9 @@ def test_correlated_cross_attention_over_pruned_points(group):
         ref_s = block.update(x_s, block.aggregate(probs, v_t))
         _, ref_t = block(x_s, x_t, keep_s, keep_t)
     real_s = ks.mask[..., None].expand_as(got_s)
-    torch.testing.assert_close(got_s[real_s], ks.gather(ref_s)[real_s], atol=1e-5, rtol=0)
+    torch.testing.assert_close(got_s[real_s], ks.take(ref_s, None)[real_s], atol=1e-5, rtol=0)
     real_t = kt.mask[..., None].expand_as(got_t)
-    torch.testing.assert_close(got_t[real_t], kt.gather(ref_t)[real_t], atol=1e-5, rtol=0)
+    torch.testing.assert_close(got_t[real_t], kt.take(ref_t, None)[real_t], atol=1e-5, rtol=0)
     # The renormalisation mattered: mixed rows put mass on points pruned from their own copy.
     raw = correlate(block.attention_probs(qk_s, qk_t, keep_t), conf, mates, affected)
     lost = (raw * ~keep_t[:, None, None, :]).sum(-1)  # (M, H, N)

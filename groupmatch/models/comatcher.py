@@ -73,6 +73,7 @@ from .lightglue import (
     _to_numpy_matches,
     apply_rotary,
     compact_order,
+    confident_pairs,
     filter_matches,
     gather_encoding,
     keep_points,
@@ -328,44 +329,6 @@ def confident_mates(conf: torch.Tensor, mates: torch.Tensor) -> torch.Tensor:
     return mates.masked_fill((mates < 0) | (mate_conf <= conf[:, None, :]), -1)
 
 
-def pairs_confident(
-    token_s: torch.Tensor,
-    token_t: torch.Tensor,
-    mask_s: torch.Tensor | None,
-    threshold: float,
-    min_ratio: float,
-    mask_t: torch.Tensor | None = None,
-    counts: tuple[torch.Tensor, torch.Tensor] | None = None,
-) -> torch.Tensor:
-    """LightGlue's stopping rule per source-target pair: (M,) bool, True where more than
-    ``min_ratio`` of the source's and the target copy's points have a token confidence of at
-    least ``threshold``; token_s (M, N), token_t (M, T) of the points in play, masks (M, N),
-    (M, T) of the real ones (None: all). ``counts`` (source, target) (M,) the points each pair
-    started with (default: the real ones): pruned points count as confident, as in LightGlue.
-    A pair with no points on one side counts as confident (nothing to match)."""
-    unsure_s = token_s < threshold
-    unsure_t = token_t < threshold
-    if mask_s is not None:
-        unsure_s &= mask_s
-    if mask_t is not None:
-        unsure_t &= mask_t
-    if counts is None:
-        n_s = (
-            token_s.new_full(token_s.shape[:1], token_s.shape[1])
-            if mask_s is None
-            else mask_s.sum(1)
-        )
-        n_t = (
-            token_t.new_full(token_t.shape[:1], token_t.shape[1])
-            if mask_t is None
-            else mask_t.sum(1)
-        )
-    else:
-        n_s, n_t = counts
-    ratio = 1.0 - (unsure_s.sum(1) + unsure_t.sum(1)).float() / (n_s + n_t).clamp(min=1)
-    return (ratio > min_ratio) | (n_s == 0) | (n_t == 0)
-
-
 def correlate(
     probs: torch.Tensor, conf: torch.Tensor, mates: torch.Tensor, affected: torch.Tensor
 ) -> torch.Tensor:
@@ -586,10 +549,6 @@ class _Kept:
         return self.order.reshape(*self.order.shape, *(1,) * len(trailing)).expand(
             -1, -1, *trailing
         )
-
-    def gather(self, x: torch.Tensor) -> torch.Tensor:
-        """Full rows (A, N, ...) -> compact rows (A, K, ...)."""
-        return x if self.order is None else x.gather(1, self._index(x))
 
     def gather_enc(self, enc: torch.Tensor) -> torch.Tensor:
         """Rotary encodings (2, A, 1, N, Dh) -> (2, A, 1, K, Dh)."""
@@ -878,7 +837,7 @@ class CoMatcher(nn.Module):
             if adaptive:
                 ratio = self.conf["depth_confidence"]
                 sub_counts = (_rows(counts[0], active), _rows(counts[1], active))
-                done = pairs_confident(token_s, token_t, ks.mask, th, ratio, kt.mask, sub_counts)
+                done = confident_pairs(token_s, token_t, ks.mask, kt.mask, *sub_counts, th, ratio)
             if bool(done.any()):
                 finished = running.clone()
                 finished[running] = done
@@ -1211,6 +1170,5 @@ __all__ = [
     "match_group",
     "match_group_matches0",
     "mates_tensor",
-    "pairs_confident",
     "theta_schedule",
 ]

@@ -448,6 +448,28 @@ def keep_points(
     return keep if mask is None else keep & mask
 
 
+def confident_pairs(
+    token0: torch.Tensor,
+    token1: torch.Tensor,
+    mask0: torch.Tensor | None,
+    mask1: torch.Tensor | None,
+    count0: torch.Tensor,
+    count1: torch.Tensor,
+    threshold: float,
+    min_ratio: float,
+) -> torch.Tensor:
+    """LightGlue's stopping rule per pair (B,) bool: more than ``min_ratio`` of the pair's
+    initial points (``count0``, ``count1`` (B,) or scalars) have a token confidence of at least
+    ``threshold``. ``token0`` (B, M), ``token1`` (B, N) are the points in play, masks (B, M),
+    (B, N) their real ones; pruned points count as confident, as in the official
+    implementation, and a pair with no points on one side is done (nothing to match)."""
+    unsure0, unsure1 = token0 < threshold, token1 < threshold
+    unsure0 = unsure0 if mask0 is None else unsure0 & mask0
+    unsure1 = unsure1 if mask1 is None else unsure1 & mask1
+    ratio = 1.0 - (unsure0.sum(1) + unsure1.sum(1)).float() / (count0 + count1).clamp(min=1)
+    return (ratio > min_ratio) | (count0 == 0) | (count1 == 0)
+
+
 def compact_order(keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Indices (B, K) that bring each row's kept points (``keep`` (B, N) bool) to the front, in
     their original order, K the most any row keeps; and the mask (B, K) of the entries that are
@@ -658,17 +680,18 @@ class LightGlue(nn.Module):
             if i == n_layers - 1:
                 break
             token0 = token1 = None
+            width, th = self.conf["width_confidence"], self.confidence_thresholds[i]
             if self.conf["depth_confidence"] > 0:
                 token0, token1 = self.token_confidence[i](desc0, desc1)
                 if self._check_if_stop(token0, token1, mask0, mask1, i, counts):
                     break
             if do_prune and desc0.shape[1] > pruning_th:
-                keep = self._keep_mask(self.log_assignment[i], desc0, token0, mask0, i)
+                keep = keep_points(self.log_assignment[i], desc0, token0, mask0, width, th)
                 desc0, enc0, ind0, mask0 = self._compact(keep, desc0, enc0, ind0)
                 prune0.scatter_add_(1, ind0, self._as_long(mask0, ind0))
                 pruned = True
             if do_prune and desc1.shape[1] > pruning_th:
-                keep = self._keep_mask(self.log_assignment[i], desc1, token1, mask1, i)
+                keep = keep_points(self.log_assignment[i], desc1, token1, mask1, width, th)
                 desc1, enc1, ind1, mask1 = self._compact(keep, desc1, enc1, ind1)
                 prune1.scatter_add_(1, ind1, self._as_long(mask1, ind1))
                 pruned = True
@@ -710,33 +733,9 @@ class LightGlue(nn.Module):
         i: int,
         counts: tuple[torch.Tensor, torch.Tensor],
     ) -> bool:
-        """Every pair has more than ``depth_confidence`` of its (initial) points confident.
-
-        Pruned points count as confident, as in the official implementation."""
-        th = self.confidence_thresholds[i]
-        unsure0, unsure1 = token0 < th, token1 < th
-        unsure0 = unsure0 if mask0 is None else unsure0 & mask0
-        unsure1 = unsure1 if mask1 is None else unsure1 & mask1
-        ratio = 1.0 - (unsure0.sum(1) + unsure1.sum(1)).float() / (counts[0] + counts[1])
-        ratio = torch.where((counts[0] == 0) | (counts[1] == 0), 1.0, ratio)  # nothing to match
-        return bool((ratio > self.conf["depth_confidence"]).all())
-
-    def _keep_mask(
-        self,
-        assignment: MatchAssignment,
-        desc: torch.Tensor,
-        token: torch.Tensor | None,
-        mask: torch.Tensor | None,
-        i: int,
-    ) -> torch.Tensor:
-        return keep_points(
-            assignment,
-            desc,
-            token,
-            mask,
-            self.conf["width_confidence"],
-            self.confidence_thresholds[i],
-        )
+        """Every pair has more than ``depth_confidence`` of its (initial) points confident."""
+        th, ratio = self.confidence_thresholds[i], self.conf["depth_confidence"]
+        return bool(confident_pairs(token0, token1, mask0, mask1, *counts, th, ratio).all())
 
     @staticmethod
     def _compact(
