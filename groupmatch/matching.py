@@ -127,8 +127,8 @@ def match_pairs(
     """Match the pairs not yet in ``matches_path`` with a pairwise ``matcher``, batches on
     ``executor`` (default: this process; the matcher is sent to the workers)."""
     # Chunks are cut from the whole pair list, not from what is left to do, so a resumed run
-    # batches every pair with the same neighbours as an uninterrupted one (batch composition
-    # changes the results of adaptive LightGlue), and a chunk is committed whole or not at all.
+    # batches every pair with the same neighbours as an uninterrupted one (padding changes the
+    # rounding of LightGlue's scores), and a chunk is committed whole or not at all.
     done = list_pairs_in_matches(matches_path)
     chunks = [pairs[i : i + CHUNK] for i in range(0, len(pairs), CHUNK)]
     todo = [

@@ -263,7 +263,19 @@ def test_adaptive_depth_and_width(pair, pred_plain):
     assert torch.equal(ref["prune0"].long(), pred["prune0"])
 
 
-@pytest.mark.parametrize("conf", [NO_ADAPT, {"depth_confidence": -1}], ids=["plain", "pruning"])
+def run_batch(model: LightGlue, pairs: list[tuple[dict, dict]]) -> dict:
+    data = {}
+    for i in (0, 1):
+        data.update({f"{k}{i}": v for k, v in pad_features([p[i] for p in pairs]).items()})
+    with torch.inference_mode():
+        return model(data)
+
+
+@pytest.mark.parametrize(
+    "conf",
+    [NO_ADAPT, {"depth_confidence": -1}, {}],
+    ids=["plain", "pruning", "adaptive"],
+)
 def test_padded_batch_equals_single_pairs(pair, conf):
     f0, f1 = pair
     model = LightGlue(conf).eval()
@@ -275,6 +287,15 @@ def test_padded_batch_equals_single_pairs(pair, conf):
         assert len(m) > 50
         np.testing.assert_array_equal(m, mb)
         np.testing.assert_allclose(s, sb, atol=1e-4)
+    # With adaptive depth each pair of the batch stops where it stops alone; these stop at
+    # different layers, so a batch that ran until all its pairs were done would differ.
+    alone = [run_batch(model, [p])["stop"] for p in pairs]
+    stops = run_batch(model, pairs)["stops"].tolist()
+    assert stops == alone
+    if conf.get("depth_confidence", 0.95) > 0:
+        assert len(set(alone)) > 1
+    else:
+        assert alone == [9, 9, 9]
 
 
 def test_zero_and_one_keypoints(pair, ours_plain):

@@ -532,9 +532,10 @@ class LightGlue(nn.Module):
     checkpoint, False for random initialisation. With weights, the architecture keys
     (input_dim, descriptor_dim, n_layers, num_heads, add_scale_ori) come from the checkpoint.
 
-    Adaptivity: ``depth_confidence`` stops all layers early once every pair in the batch has that
-    fraction of confident points; ``width_confidence`` prunes points that are confidently
-    unmatchable. Disable either with -1. For a single pair this is the official behaviour.
+    Adaptivity: ``depth_confidence`` stops a pair early once that fraction of its points is
+    confident; ``width_confidence`` prunes points that are confidently unmatchable. Disable
+    either with -1. Each pair of a batch stops and prunes on its own, as it would alone (the
+    official behaviour for a single pair), so its matches do not depend on its batch.
     """
 
     default_conf = {
@@ -619,7 +620,8 @@ class LightGlue(nn.Module):
 
         Output: ``matches0`` (B, M) long, index into image 1 or -1; ``matches1`` (B, N);
         ``matching_scores0`` (B, M), ``matching_scores1`` (B, N) float; ``stop`` (int) the
-        number of layers run; ``log_assignment`` (B, M+1, N+1) when width pruning is off;
+        most layers any pair ran; ``stops`` (B,) long, the layers each pair ran;
+        ``log_assignment`` (B, M+1, N+1) when width pruning is off;
         ``prune0`` (B, M), ``prune1`` (B, N) long, 1 + the pruning steps each point survived,
         when it is on. Padded points never match.
         """
@@ -649,7 +651,7 @@ class LightGlue(nn.Module):
         do_prune = self.conf["width_confidence"] > 0
         n_layers = self.conf["n_layers"]
         if m == 0 or n == 0 or n_layers == 0:
-            return self._empty_output(b, m, n, device, 0, do_prune)
+            return self._empty_output(b, m, n, device, 0, do_prune, kpts0.dtype)
 
         kpts0 = normalize_keypoints(kpts0, data.get("image_size0"))
         kpts1 = normalize_keypoints(kpts1, data.get("image_size1"))
@@ -667,11 +669,15 @@ class LightGlue(nn.Module):
             desc0, desc1 = desc0.half(), desc1.half()
         enc0, enc1 = self.posenc(kpts0), self.posenc(kpts1)
 
-        # Points still in play: their original indices and (with padding) a validity mask.
+        # Pairs still running (their rows in the batch) and, per pair, the points still in play:
+        # their original indices and (with padding) a validity mask.
+        out = self._empty_output(b, m, n, device, 0, do_prune, kpts0.dtype)
+        stops = out["stops"]
+        rows = torch.arange(b, device=device)
         ind0 = torch.arange(m, device=device).expand(b, m)
         ind1 = torch.arange(n, device=device).expand(b, n)
-        prune0 = torch.ones((b, m), dtype=torch.long, device=device) if do_prune else None
-        prune1 = torch.ones((b, n), dtype=torch.long, device=device) if do_prune else None
+        prune0 = out["prune0"].clone() if do_prune else None
+        prune1 = out["prune1"].clone() if do_prune else None
         counts = (self._count(mask0, m, device), self._count(mask1, n, device))
         pruning_th = self.pruning_min_kpts(device)
         pruned = False
@@ -683,8 +689,25 @@ class LightGlue(nn.Module):
             width, th = self.conf["width_confidence"], self.confidence_thresholds[i]
             if self.conf["depth_confidence"] > 0:
                 token0, token1 = self.token_confidence[i](desc0, desc1)
-                if self._check_if_stop(token0, token1, mask0, mask1, i, counts):
+                ratio = self.conf["depth_confidence"]
+                done = confident_pairs(token0, token1, mask0, mask1, *counts, th, ratio)
+                if bool(done.all()):
                     break
+                if bool(done.any()):
+                    # A pair that is done gets its matches from this layer and leaves the batch,
+                    # so its result does not depend on the other pairs of the batch.
+                    state = (desc0, desc1, mask0, mask1, ind0, ind1, prune0, prune1)
+                    self._finish(out, i, rows, done, pruned, *state)
+                    go = ~done
+                    rows, desc0, desc1, ind0, ind1 = (
+                        t[go] for t in (rows, desc0, desc1, ind0, ind1)
+                    )
+                    enc0, enc1 = enc0[:, go], enc1[:, go]
+                    token0, token1 = token0[go], token1[go]
+                    mask0, mask1, prune0, prune1 = (
+                        None if t is None else t[go] for t in (mask0, mask1, prune0, prune1)
+                    )
+                    counts = tuple(c if c.ndim == 0 else c[go] for c in counts)
             if do_prune and desc0.shape[1] > pruning_th:
                 keep = keep_points(self.log_assignment[i], desc0, token0, mask0, width, th)
                 desc0, enc0, ind0, mask0 = self._compact(keep, desc0, enc0, ind0)
@@ -696,24 +719,59 @@ class LightGlue(nn.Module):
                 prune1.scatter_add_(1, ind1, self._as_long(mask1, ind1))
                 pruned = True
             if desc0.shape[1] == 0 or desc1.shape[1] == 0:
-                return self._empty_output(b, m, n, device, i + 1, do_prune, prune0, prune1)
+                # Nothing left to match in the running pairs: they end without matches.
+                stops[rows] = i + 1
+                if do_prune:
+                    out["prune0"][rows], out["prune1"][rows] = prune0, prune1
+                out["stop"] = int(stops.max())
+                return out
 
-        scores = self.log_assignment[i].scores(desc0, desc1, mask0, mask1)
+        everyone = torch.ones(len(rows), dtype=torch.bool, device=device)
+        state = (desc0, desc1, mask0, mask1, ind0, ind1, prune0, prune1)
+        self._finish(out, i, rows, everyone, pruned, *state)
+        out["stop"] = int(stops.max())
+        return out
+
+    def _finish(
+        self,
+        out: dict[str, torch.Tensor | int],
+        i: int,
+        rows: torch.Tensor,
+        sel: torch.Tensor,
+        pruned: bool,
+        desc0: torch.Tensor,
+        desc1: torch.Tensor,
+        mask0: torch.Tensor | None,
+        mask1: torch.Tensor | None,
+        ind0: torch.Tensor,
+        ind1: torch.Tensor,
+        prune0: torch.Tensor | None,
+        prune1: torch.Tensor | None,
+    ) -> None:
+        """Match the running pairs ``sel`` (bool over ``rows``, their batch rows) with layer
+        ``i``'s head and write their results into ``out``."""
+        mask0 = None if mask0 is None else mask0[sel]
+        mask1 = None if mask1 is None else mask1[sel]
+        scores = self.log_assignment[i].scores(desc0[sel], desc1[sel], mask0, mask1)
         m0, m1, mscores0, mscores1 = filter_matches(scores, self.conf["filter_threshold"])
         if mask0 is not None:
             m0, mscores0 = m0.masked_fill(~mask0, -1), mscores0.masked_fill(~mask0, 0)
         if mask1 is not None:
             m1, mscores1 = m1.masked_fill(~mask1, -1), mscores1.masked_fill(~mask1, 0)
-        out = {"stop": i + 1}
         if pruned:
-            m0, mscores0 = self._scatter_back(m0, mscores0, ind0, ind1, m)
-            m1, mscores1 = self._scatter_back(m1, mscores1, ind1, ind0, n)
-        if do_prune:
-            out.update(prune0=prune0, prune1=prune1)
+            m, n = out["matches0"].shape[1], out["matches1"].shape[1]
+            m0, mscores0 = self._scatter_back(m0, mscores0, ind0[sel], ind1[sel], m)
+            m1, mscores1 = self._scatter_back(m1, mscores1, ind1[sel], ind0[sel], n)
+        r = rows[sel]
+        out["matches0"][r], out["matches1"][r] = m0, m1
+        dtype = out["matching_scores0"].dtype  # the input's: mixed precision scores in half
+        out["matching_scores0"][r] = mscores0.to(dtype)
+        out["matching_scores1"][r] = mscores1.to(dtype)
+        out["stops"][r] = i + 1
+        if prune0 is not None:
+            out["prune0"][r], out["prune1"][r] = prune0[sel], prune1[sel]
         else:
-            out["log_assignment"] = scores
-        out.update(matches0=m0, matches1=m1, matching_scores0=mscores0, matching_scores1=mscores1)
-        return out
+            out["log_assignment"][r] = scores.to(dtype)
 
     @staticmethod
     def _count(mask: torch.Tensor | None, n: int, device: torch.device) -> torch.Tensor:
@@ -723,19 +781,6 @@ class LightGlue(nn.Module):
     @staticmethod
     def _as_long(mask: torch.Tensor | None, ind: torch.Tensor) -> torch.Tensor:
         return torch.ones_like(ind) if mask is None else mask.long()
-
-    def _check_if_stop(
-        self,
-        token0: torch.Tensor,
-        token1: torch.Tensor,
-        mask0: torch.Tensor | None,
-        mask1: torch.Tensor | None,
-        i: int,
-        counts: tuple[torch.Tensor, torch.Tensor],
-    ) -> bool:
-        """Every pair has more than ``depth_confidence`` of its (initial) points confident."""
-        th, ratio = self.confidence_thresholds[i], self.conf["depth_confidence"]
-        return bool(confident_pairs(token0, token1, mask0, mask1, *counts, th, ratio).all())
 
     @staticmethod
     def _compact(
@@ -773,23 +818,22 @@ class LightGlue(nn.Module):
         device: torch.device,
         stop: int,
         do_prune: bool,
-        prune0: torch.Tensor | None = None,
-        prune1: torch.Tensor | None = None,
+        dtype: torch.dtype = torch.float32,
     ) -> dict[str, torch.Tensor | int]:
+        """Outputs of a batch in which no pair has matches (yet); scores in ``dtype``."""
         out = {
             "matches0": torch.full((b, m), -1, dtype=torch.long, device=device),
             "matches1": torch.full((b, n), -1, dtype=torch.long, device=device),
-            "matching_scores0": torch.zeros((b, m), device=device),
-            "matching_scores1": torch.zeros((b, n), device=device),
+            "matching_scores0": torch.zeros((b, m), dtype=dtype, device=device),
+            "matching_scores1": torch.zeros((b, n), dtype=dtype, device=device),
             "stop": stop,
+            "stops": torch.full((b,), stop, dtype=torch.long, device=device),
         }
         if do_prune:
             out["prune0"] = torch.ones((b, m), dtype=torch.long, device=device)
             out["prune1"] = torch.ones((b, n), dtype=torch.long, device=device)
-            if prune0 is not None:
-                out["prune0"], out["prune1"] = prune0, prune1
         else:
-            log = torch.full((b, m + 1, n + 1), -float("inf"), device=device)
+            log = torch.full((b, m + 1, n + 1), -float("inf"), dtype=dtype, device=device)
             log[:, :m, n] = 0
             log[:, m, :n] = 0
             out["log_assignment"] = log
@@ -894,8 +938,8 @@ def match_pairs_batched(
     """:func:`match_pair` for many pairs, padded into batches of up to ``batch_size``.
 
     Pairs of similar size are batched together; results come back in the order of ``pairs``.
-    With adaptive depth, a batch runs until all its pairs are confident, so results can differ
-    slightly from matching the pairs one by one.
+    Each pair stops and prunes on its own, so its matches are those of matching it alone (scores
+    equal to float rounding: padded kernels round differently).
     """
     if batch_size < 1:
         raise GroupmatchError(f"batch size must be at least 1, got {batch_size}")
