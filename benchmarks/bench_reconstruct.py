@@ -37,13 +37,18 @@ SYNTH_SCENES = {"synth-occluded": ("occluded", 30, 0), "synth-repetitive": ("rep
 
 
 def known_camera(gt_dir: Path) -> tuple[str | None, str | None]:
-    """The one camera of the ground truth as (model, params); (None, None) when it has several
-    (templeRing's two principal points): then every method estimates the intrinsics."""
+    """The camera all images of the ground truth share, as (model, params); (None, None) when
+    they differ (templeRing's two principal points): then every method estimates the
+    intrinsics. A ground truth may list the shared camera once or once per image."""
     rec = pycolmap.Reconstruction(str(gt_dir))
-    if len(rec.cameras) != 1:
+    cameras = {
+        (cam.model.name, cam.width, cam.height, ",".join(f"{p:.6f}" for p in cam.params))
+        for cam in rec.cameras.values()
+    }
+    if len(cameras) != 1:
         return None, None
-    cam = next(iter(rec.cameras.values()))
-    return cam.model.name, ",".join(f"{p:.6f}" for p in cam.params)
+    model, _, _, params = cameras.pop()
+    return model, params
 
 
 def scene_dirs(name: str, work: Path) -> tuple[Path, Path]:
