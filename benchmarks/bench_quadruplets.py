@@ -5,18 +5,23 @@ Two splits, so that CoMatcher's defaults are chosen on data the evaluation does 
 - ``eval``: synthetic scenes of the ``occluded`` and ``repetitive`` presets (seed 0; 24 views,
   640x480; quadruplets of co-visible views from the true overlap ``gt/overlap.npy``) and the shared
   scenes fountain-P11 and Herz-Jesus-P8 (four consecutive images, the second one the target;
-  DISK at 1024 px); RANSAC seed 0.
+  DISK at 1024 px); even RANSAC seeds (0, 2, 4, ...).
 - ``tune``: the same presets rendered with seed 1 (other scenes) and templeRing (four consecutive
-  images); RANSAC seed 1.
+  images); odd RANSAC seeds (1, 3, 5, ...).
 
 Per quadruplet: DISK features (1024 points), intra-group tracks among the three sources from
 ``connecting.connect_group`` with the pipeline's LightGlue matcher and the true cameras, then the
 matches of each source-target pair from each method, its relative pose (seeded RANSAC on the
-essential matrix with the true intrinsics, ``colmap_db.verify_pair``) and its error
-max(rotation, translation angle) against the truth. Reported: AUC@5/10/20 of the pose error, match
-precision (synthetic: reprojection with the true depth within 3 px; real: symmetric epipolar
-distance within 3 px), matches per pair, layers run, and the AUC@5 difference to LightGlue at the
-same depth setting (all layers, or adaptive depth).
+essential matrix with the true intrinsics, ``colmap_db.verify_pair``, once per RANSAC seed,
+``--ransac-seeds`` of them) and its error max(rotation, translation angle) against the truth.
+Reported: AUC@5/10/20 of the pose errors of all pairs and seeds, match precision (synthetic:
+reprojection with the true depth within 3 px; real: symmetric epipolar distance within 3 px),
+matches per pair, layers run, and the AUC@5 difference to LightGlue at the same depth setting
+(all layers, or adaptive depth) with its standard error over the pairs.
+
+Why several RANSAC seeds: a method that changes one match changes the whole sequence of RANSAC
+samples, so with one seed a pair's pose error moves by RANSAC's own spread, which is not the
+method's doing; averaging over seeds takes most of that noise out of the differences.
 
 Methods: LightGlue pairwise with all layers and with its default adaptivity (depth 0.95, width
 0.99, as the pipeline matches pairs); CoMatcher untrained (zero gates: Source/Target Cross are the
@@ -72,7 +77,7 @@ SPLITS = {
         "templeRing": None,
     },
 }
-RANSAC_SEED = {"eval": 0, "tune": 1}
+FIRST_RANSAC_SEED = {"eval": 0, "tune": 1}  # seeds step by 2: the splits never share one
 NO_ADAPT = {"depth_confidence": -1, "width_confidence": -1}
 DEFAULT_VARIANTS = ['{"depth_confidence": -1, "width_confidence": -1}', "{}"]
 
@@ -192,6 +197,19 @@ def comatcher_matches(model: CoMatcher, target: dict, sources: list[dict], track
     return out, pred["stop"]
 
 
+def paired_delta_se(err: np.ndarray, ref: np.ndarray, threshold: float = 5.0) -> float:
+    """Standard error, in AUC points, of the mean over pairs of the per-pair difference of
+    max(0, 1 - error / threshold) (averaged over seeds): the AUC difference's noise over pairs.
+    ``err``, ``ref``: (pairs, seeds) pose errors of a method and of its reference."""
+
+    def score(e: np.ndarray) -> np.ndarray:
+        e = np.nan_to_num(np.asarray(e, float), nan=np.inf)
+        return np.clip(1 - e / threshold, 0, None).mean(1)
+
+    d = score(err) - score(ref)
+    return float(100 * d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+
+
 def pairs_as_arrays(results: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
     return {f"m{k}": idx for k, (idx, _) in enumerate(results)}
 
@@ -204,6 +222,7 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/groupmatch_quadruplets"))
     parser.add_argument("--cache", type=Path, default=ROOT / "out" / "bench_quads")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--ransac-seeds", type=int, default=5, help="RANSAC runs per pair")
     parser.add_argument("--sets", nargs="*", default=None, help="default: all of the split")
     parser.add_argument(
         "--comatcher", nargs="*", default=DEFAULT_VARIANTS, help="CoMatcher confs (JSON)"
@@ -211,7 +230,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     split = SPLITS[args.split]
-    seed = RANSAC_SEED[args.split]
+    seeds = [FIRST_RANSAC_SEED[args.split] + 2 * k for k in range(args.ransac_seeds)]
     extractor = DISK({"max_keypoints": args.keypoints}, device="cpu")
     pair_matcher = LightGlueMatcher({"batch_size": 8}, device="cpu")
     lightglue = {"full": LightGlue(NO_ADAPT).eval(), "adaptive": LightGlue().eval()}
@@ -266,10 +285,10 @@ def main() -> None:
                     stats[method]["stop"].append(stop)
                 for s, matches in enumerate(pair_matches):
                     f0, f1, g0 = src_feats[s], feats[target], g[s + 1]
-                    tvg = verify_pair(
-                        cams[s + 1], f0["keypoints"], cams[0], f1["keypoints"], matches, 4.0, seed
+                    pair_inputs = (cams[s + 1], f0["keypoints"], cams[0], f1["keypoints"], matches)
+                    stats[method]["err"].append(
+                        [pose_error(verify_pair(*pair_inputs, 4.0, r), g0, g[0]) for r in seeds]
                     )
-                    stats[method]["err"].append(pose_error(tvg, g0, g[0]))
                     depths = None if depth_t is None else (g0["depth"](), depth_t)
                     ok = correct_matches(
                         f0["keypoints"][matches[:, 0]],
@@ -280,17 +299,21 @@ def main() -> None:
                     )
                     stats[method]["correct"] += int(ok.sum())
                     stats[method]["total"] += len(matches)
-        aucs = {method: pose_auc(np.array(st["err"])) for method, st in stats.items()}
+        aucs = {method: pose_auc(np.ravel(st["err"])) for method, st in stats.items()}
         for method, st in stats.items():
             full = method == "LightGlue full" or (
                 method.startswith("CoMatcher")
                 and variants[method.removeprefix("CoMatcher ")].conf["depth_confidence"] <= 0
             )
-            ref = aucs["LightGlue full" if full else "LightGlue adaptive"][0]
+            ref_method = "LightGlue full" if full else "LightGlue adaptive"
+            ref = aucs[ref_method][0]
             prec = 100 * st["correct"] / max(st["total"], 1)
             pairs = len(st["err"])
             stop = f"{np.mean(st['stop']):.1f}" if st["stop"] else "-"
-            delta = "" if method.startswith("LightGlue") else f"{aucs[method][0] - ref:+.1f}"
+            delta = ""
+            if not method.startswith("LightGlue"):
+                se = paired_delta_se(np.array(st["err"]), np.array(stats[ref_method]["err"]))
+                delta = f"{aucs[method][0] - ref:+.2f} ± {se:.2f}"
             rows.append(
                 (
                     set_name,
@@ -305,8 +328,9 @@ def main() -> None:
             )
         print(f"{set_name}: {len(quads)} quadruplets, {time.time() - start:.0f} s", flush=True)
     print(
-        f"\nsplit {args.split}, DISK {args.keypoints} points, RANSAC seed {seed}; CoMatcher "
-        "untrained (zero gates); stop: mean layers run per pass"
+        f"\nsplit {args.split}, DISK {args.keypoints} points, RANSAC seeds {seeds}; CoMatcher "
+        "untrained (zero gates); stop: mean layers run per pass; Δ ± its standard error over "
+        "the pairs"
     )
     print(
         "| set | quads | method | AUC@5 | AUC@10 | AUC@20 | ΔAUC@5 vs LightGlue same depth | "
