@@ -3,11 +3,13 @@
 For each threshold, the matches in ``RUN/matches.h5`` whose score is below it are dropped, the
 COLMAP database is rebuilt (same cameras, seeded verification) and mapped again, and the model
 is evaluated against the ground truth. Nothing is matched again, so a sweep takes seconds per
-threshold. RUN is a finished ``reconstruct`` folder, e.g. one of ``bench_reconstruct.py``:
+threshold. ``--seeds`` repeats verification and mapping with other seeds and reports the means
+(and each seed's AUC@5), which separates a matcher's effect from the spread of RANSAC and the
+mapper. RUN is a finished ``reconstruct`` folder, e.g. one of ``bench_reconstruct.py``:
 
     .venv/bin/python benchmarks/bench_match_threshold.py \\
         out/bench_default/runs/fountain-P11/disk_lightglue \\
-        ../shared/datasets/fountain-P11 --thresholds 0.1 0.3 0.5 0.7
+        ../shared/datasets/fountain-P11 --thresholds 0.1 0.3 0.5 0.7 --seeds 0 1 2 3 4
 """
 
 from __future__ import annotations
@@ -17,11 +19,14 @@ import tempfile
 from pathlib import Path
 
 import h5py
+import numpy as np
 
 from groupmatch.colmap_db import build_database, parse_camera
 from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate
 from groupmatch.mapping import reconstruct
+
+MEANS = ("num_points3D", "mean_track_length", "auc5", "auc10")
 
 
 def filtered_matches(src: Path, dst: Path, threshold: float) -> None:
@@ -38,52 +43,66 @@ def filtered_matches(src: Path, dst: Path, threshold: float) -> None:
         fin.visititems(copy)
 
 
+def remap(run: Path, scene: Path, threshold: float, seed: int) -> tuple[dict, dict]:
+    """Verification and mapping of the matches of ``run`` scoring at least ``threshold``, with
+    ``seed``: (database statistics, metrics against the ground truth)."""
+    config = load_config(run / "config.yaml")
+    names = run.joinpath("images.txt").read_text().split()
+    pairs = [tuple(line.split()) for line in run.joinpath("pairs.txt").read_text().splitlines()]
+    camera = parse_camera(config.camera.model, config.camera.params)
+    images = scene / "images"
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        filtered_matches(run / "matches.h5", tmp / "matches.h5", threshold)
+        stats = build_database(
+            images,
+            run / "features.h5",
+            tmp / "matches.h5",
+            names,
+            pairs,
+            tmp / "database.db",
+            camera,
+            seed=seed,
+            max_error=config.verification.max_error,
+        )
+        reconstruct(
+            tmp / "database.db",
+            images,
+            tmp / "sparse",
+            len(names),
+            seed=seed,
+            fix_intrinsics=camera is not None,
+            mapper=config.mapping.mapper,
+            num_threads=config.mapping.num_threads,
+        )
+        return stats, evaluate(tmp / "sparse" / "0", scene / "gt")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a finished reconstruct folder")
     parser.add_argument("scene", type=Path, help="folder with images/ and gt/")
     parser.add_argument("--thresholds", type=float, nargs="+", default=[0.1, 0.3, 0.5, 0.7])
+    parser.add_argument("--seeds", type=int, nargs="+", help="default: the run's seed")
     args = parser.parse_args()
-    config = load_config(args.run / "config.yaml")
-    names = args.run.joinpath("images.txt").read_text().split()
-    pairs = [
-        tuple(line.split()) for line in args.run.joinpath("pairs.txt").read_text().splitlines()
-    ]
-    camera = parse_camera(config.camera.model, config.camera.params)
-    images = args.scene / "images"
-    print(f"{args.run}: {len(names)} images, {len(pairs)} pairs")
-    print("| min score | inlier matches | registered | 3D points | track length | AUC@5 | AUC@10 |")
-    print("|---|---|---|---|---|---|---|")
+    seeds = args.seeds or [load_config(args.run / "config.yaml").seed]
+    pairs = len(args.run.joinpath("pairs.txt").read_text().splitlines())
+    print(f"{args.run}: {pairs} pairs, seeds {seeds}; means over the seeds")
+    print(
+        "| min score | inlier matches | registered | 3D points | track length | AUC@5 | AUC@10 "
+        "| AUC@5 per seed |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for threshold in args.thresholds:
-        with tempfile.TemporaryDirectory() as tmp:
-            tmp = Path(tmp)
-            filtered_matches(args.run / "matches.h5", tmp / "matches.h5", threshold)
-            stats = build_database(
-                images,
-                args.run / "features.h5",
-                tmp / "matches.h5",
-                names,
-                pairs,
-                tmp / "database.db",
-                camera,
-                seed=config.seed,
-                max_error=config.verification.max_error,
-            )
-            reconstruct(
-                tmp / "database.db",
-                images,
-                tmp / "sparse",
-                len(names),
-                seed=config.seed,
-                fix_intrinsics=camera is not None,
-                mapper=config.mapping.mapper,
-                num_threads=config.mapping.num_threads,
-            )
-            m = evaluate(tmp / "sparse" / "0", args.scene / "gt")
+        runs = [remap(args.run, args.scene, threshold, seed) for seed in seeds]
+        metrics = [m for _, m in runs]
+        mean = {k: np.mean([m[k] for m in metrics]) for k in MEANS}
+        registered = "-".join(str(r) for r in sorted({m["registered"] for m in metrics}))
+        per_seed = " ".join(f"{m['auc5']:.2f}" for m in metrics)
         print(
-            f"| {threshold:g} | {stats['inliers']} | {m['registered']}/{m['total']} "
-            f"| {m['num_points3D']} | {m['mean_track_length']:.2f} | {m['auc5']:.2f} "
-            f"| {m['auc10']:.2f} |",
+            f"| {threshold:g} | {runs[0][0]['inliers']} | {registered}/{metrics[0]['total']} "
+            f"| {mean['num_points3D']:.0f} | {mean['mean_track_length']:.2f} "
+            f"| {mean['auc5']:.2f} | {mean['auc10']:.2f} | {per_seed} |",
             flush=True,
         )
 
