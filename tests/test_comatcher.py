@@ -137,14 +137,6 @@ def test_one_source_is_lightglue(group):
     np.testing.assert_allclose(got[0][1], ref["matching_scores0"][0].numpy()[m0 > -1], atol=1e-5)
 
 
-def lightglue_batch(model: LightGlue, pairs: list[tuple[dict, dict]]) -> dict:
-    data = {}
-    for i in (0, 1):
-        data.update({f"{k}{i}": v for k, v in pad_features([p[i] for p in pairs]).items()})
-    with torch.inference_mode():
-        return model(data)
-
-
 WIDTH = pytest.mark.parametrize("width", [0.99, -1], ids=["pruning", "no-pruning"])
 
 

@@ -20,6 +20,7 @@ from groupmatch.models.lightglue import (
     match_pair,
     match_pairs_batched,
     pad_features,
+    pair_batch,
 )
 from groupmatch.models.weights import load_state_dict, reference_lightglue, scm_weight_path
 
@@ -263,14 +264,6 @@ def test_adaptive_depth_and_width(pair, pred_plain):
     assert torch.equal(ref["prune0"].long(), pred["prune0"])
 
 
-def run_batch(model: LightGlue, pairs: list[tuple[dict, dict]]) -> dict:
-    data = {}
-    for i in (0, 1):
-        data.update({f"{k}{i}": v for k, v in pad_features([p[i] for p in pairs]).items()})
-    with torch.inference_mode():
-        return model(data)
-
-
 @pytest.mark.parametrize(
     "conf",
     [NO_ADAPT, {"depth_confidence": -1}, {}],
@@ -289,8 +282,9 @@ def test_padded_batch_equals_single_pairs(pair, conf):
         np.testing.assert_allclose(s, sb, atol=1e-4)
     # With adaptive depth each pair of the batch stops where it stops alone; these stop at
     # different layers, so a batch that ran until all its pairs were done would differ.
-    alone = [run_batch(model, [p])["stop"] for p in pairs]
-    stops = run_batch(model, pairs)["stops"].tolist()
+    with torch.inference_mode():
+        alone = [model(pair_batch([p]))["stop"] for p in pairs]
+        stops = model(pair_batch(pairs))["stops"].tolist()
     assert stops == alone
     if conf.get("depth_confidence", 0.95) > 0:
         assert len(set(alone)) > 1

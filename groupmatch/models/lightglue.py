@@ -893,9 +893,12 @@ def pad_features(
     return out
 
 
-def _pair_batch(
-    pairs: Sequence[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]], device: torch.device
+def pair_batch(
+    pairs: Sequence[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]],
+    device: torch.device | str = "cpu",
 ) -> dict[str, torch.Tensor]:
+    """LightGlue's input for image pairs of features: ``keypoints0``, ``mask0``, ... padded, see
+    :func:`pad_features`."""
     data = {}
     for side in (0, 1):
         batch = pad_features([p[side] for p in pairs], device)
@@ -949,7 +952,7 @@ def match_pairs_batched(
     results: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(pairs)
     for start in range(0, len(order), batch_size):
         chunk = order[start : start + batch_size]
-        pred = model(_pair_batch([pairs[j] for j in chunk], device))
+        pred = model(pair_batch([pairs[j] for j in chunk], device))
         for row, j in enumerate(chunk):
             n0 = len(pairs[j][0]["keypoints"])
             results[j] = _to_numpy_matches(
