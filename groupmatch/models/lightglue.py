@@ -697,7 +697,7 @@ class LightGlue(nn.Module):
                     # A pair that is done gets its matches from this layer and leaves the batch,
                     # so its result does not depend on the other pairs of the batch.
                     state = (desc0, desc1, mask0, mask1, ind0, ind1, prune0, prune1)
-                    self._finish(out, i, rows, done, pruned, *state)
+                    self._finish(out, i, rows, done, pruned, state)
                     go = ~done
                     rows, desc0, desc1, ind0, ind1 = (
                         t[go] for t in (rows, desc0, desc1, ind0, ind1)
@@ -728,7 +728,7 @@ class LightGlue(nn.Module):
 
         everyone = torch.ones(len(rows), dtype=torch.bool, device=device)
         state = (desc0, desc1, mask0, mask1, ind0, ind1, prune0, prune1)
-        self._finish(out, i, rows, everyone, pruned, *state)
+        self._finish(out, i, rows, everyone, pruned, state)
         out["stop"] = int(stops.max())
         return out
 
@@ -739,17 +739,12 @@ class LightGlue(nn.Module):
         rows: torch.Tensor,
         sel: torch.Tensor,
         pruned: bool,
-        desc0: torch.Tensor,
-        desc1: torch.Tensor,
-        mask0: torch.Tensor | None,
-        mask1: torch.Tensor | None,
-        ind0: torch.Tensor,
-        ind1: torch.Tensor,
-        prune0: torch.Tensor | None,
-        prune1: torch.Tensor | None,
+        state: tuple,
     ) -> None:
         """Match the running pairs ``sel`` (bool over ``rows``, their batch rows) with layer
-        ``i``'s head and write their results into ``out``."""
+        ``i``'s head and write their results into ``out``. ``state``: the running pairs'
+        (desc0, desc1, mask0, mask1, ind0, ind1, prune0, prune1) as in the layer loop."""
+        desc0, desc1, mask0, mask1, ind0, ind1, prune0, prune1 = state
         mask0 = None if mask0 is None else mask0[sel]
         mask1 = None if mask1 is None else mask1[sel]
         scores = self.log_assignment[i].scores(desc0[sel], desc1[sel], mask0, mask1)
@@ -764,7 +759,7 @@ class LightGlue(nn.Module):
             m1, mscores1 = self._scatter_back(m1, mscores1, ind1[sel], ind0[sel], n)
         r = rows[sel]
         out["matches0"][r], out["matches1"][r] = m0, m1
-        dtype = out["matching_scores0"].dtype  # the input's: mixed precision scores in half
+        dtype = out["matching_scores0"].dtype  # the input's; mixed precision computes in half
         out["matching_scores0"][r] = mscores0.to(dtype)
         out["matching_scores1"][r] = mscores1.to(dtype)
         out["stops"][r] = i + 1
