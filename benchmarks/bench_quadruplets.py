@@ -16,8 +16,10 @@ essential matrix with the true intrinsics, ``colmap_db.verify_pair``, once per R
 ``--ransac-seeds`` of them) and its error max(rotation, translation angle) against the truth.
 Reported: AUC@5/10/20 of the pose errors of all pairs and seeds, match precision (synthetic:
 reprojection with the true depth within 3 px; real: symmetric epipolar distance within 3 px),
-matches per pair, layers run, and the AUC@5 difference to LightGlue at the same depth setting
-(all layers, or adaptive depth) with its standard error over the pairs.
+matches per pair, layers run, the AUC@5 difference to LightGlue at the same depth setting
+(all layers, or adaptive depth) with its standard error over the pairs, and the share of the
+intra-group track links (observation pairs of one track, each source pair once) that are correct
+by the same test as the matches: what the track-based parts of CoMatcher are given.
 
 Why several RANSAC seeds: a method that changes one match changes the whole sequence of RANSAC
 samples, so with one seed a pair's pose error moves by RANSAC's own spread, which is not the
@@ -60,6 +62,7 @@ from groupmatch.models.comatcher import CoMatcher, group_inputs
 from groupmatch.models.lightglue import LightGlue, match_pair
 from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints
+from groupmatch.tracks import mate_table, track_mates
 
 ROOT = Path(__file__).resolve().parents[1]
 DATASETS = ROOT.parent / "shared" / "datasets"
@@ -197,6 +200,24 @@ def comatcher_matches(model: CoMatcher, target: dict, sources: list[dict], track
     return out, pred["stop"]
 
 
+def track_precision(
+    tracks: list[np.ndarray], feats: list[dict], g: list[dict], depths: list | None
+) -> tuple[int, int]:
+    """(correct, total) over the pairs of observations that share an intra-group track, each
+    pair of sources once, checked as the matches are (``correct_matches``)."""
+    table = track_mates(tracks)
+    correct = total = 0
+    for i in range(len(tracks)):
+        for j in range(i + 1, len(tracks)):
+            mates = mate_table(tracks, i, j, table)
+            u = np.flatnonzero(mates >= 0)
+            pair_depths = None if depths is None else (depths[i], depths[j])
+            x0, x1 = feats[i]["keypoints"][u], feats[j]["keypoints"][mates[u]]
+            correct += int(correct_matches(x0, x1, g[i], g[j], pair_depths).sum())
+            total += len(u)
+    return correct, total
+
+
 def paired_delta_se(err: np.ndarray, ref: np.ndarray, threshold: float = 5.0) -> float:
     """Standard error, in AUC points, of the mean over pairs of the per-pair difference of
     max(0, 1 - error / threshold) (averaged over seeds): the AUC difference's noise over pairs.
@@ -246,6 +267,7 @@ def main() -> None:
         kp = args.keypoints
         feats: dict[int, dict] = {}
         stats = {k: {"err": [], "correct": 0, "total": 0, "stop": []} for k in methods}
+        track_counts = np.zeros(2, np.int64)  # correct, total observation pairs in tracks
         for quad in quads:
             for k in quad:
                 if k not in feats:
@@ -280,6 +302,8 @@ def main() -> None:
                     model, feats[target], src_feats, tracks
                 )
             depth_t = g[0]["depth"]() if g[0]["depth"] else None
+            src_depths = None if depth_t is None else [x["depth"]() for x in g[1:]]
+            track_counts += track_precision(tracks, src_feats, g[1:], src_depths)
             for method, (pair_matches, stop) in results.items():
                 if stop is not None:
                     stats[method]["stop"].append(stop)
@@ -300,6 +324,7 @@ def main() -> None:
                     stats[method]["correct"] += int(ok.sum())
                     stats[method]["total"] += len(matches)
         aucs = {method: pose_auc(np.ravel(st["err"])) for method, st in stats.items()}
+        track_prec = 100 * track_counts[0] / max(track_counts[1], 1)
         for method, st in stats.items():
             full = method == "LightGlue full" or (
                 method.startswith("CoMatcher")
@@ -324,9 +349,14 @@ def main() -> None:
                     prec,
                     st["total"] / pairs,
                     stop,
+                    track_prec,
                 )
             )
-        print(f"{set_name}: {len(quads)} quadruplets, {time.time() - start:.0f} s", flush=True)
+        print(
+            f"{set_name}: {len(quads)} quadruplets, tracks {track_prec:.1f}% correct "
+            f"({track_counts[1]} observation pairs), {time.time() - start:.0f} s",
+            flush=True,
+        )
     print(
         f"\nsplit {args.split}, DISK {args.keypoints} points, RANSAC seeds {seeds}; CoMatcher "
         "untrained (zero gates); stop: mean layers run per pass; Δ ± its standard error over "
@@ -334,13 +364,13 @@ def main() -> None:
     )
     print(
         "| set | quads | method | AUC@5 | AUC@10 | AUC@20 | ΔAUC@5 vs LightGlue same depth | "
-        "precision % | matches/pair | stop |"
+        "precision % | matches/pair | stop | tracks correct % |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for set_name, nq, method, a5, a10, a20, delta, prec, cnt, stop in rows:
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for set_name, nq, method, a5, a10, a20, delta, prec, cnt, stop, tprec in rows:
         print(
             f"| {set_name} | {nq} | {method} | {a5:.1f} | {a10:.1f} | {a20:.1f} | {delta} | "
-            f"{prec:.1f} | {cnt:.0f} | {stop} |"
+            f"{prec:.1f} | {cnt:.0f} | {stop} | {tprec:.1f} |"
         )
 
 

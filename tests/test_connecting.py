@@ -10,22 +10,23 @@ from groupmatch.features import extract
 from groupmatch.io import read_features, read_matches
 from groupmatch.matching import NearestNeighborMatcher
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints_from_gt
-from groupmatch.tracks import read_tracks
+from groupmatch.tracks import mate_table, read_tracks, track_mates
 
 
 def track_precision(names, feats, track_ids, gt, px=3.0):
     """Fraction of observation pairs in one track that truly correspond within ``px``."""
     good = total = 0
+    table = track_mates(track_ids)
     for i, j in itertools.permutations(range(len(names)), 2):
-        shared = np.intersect1d(track_ids[i][track_ids[i] > -1], track_ids[j][track_ids[j] > -1])
-        if len(shared) == 0:
+        mates = mate_table(track_ids, i, j, table)
+        u = np.flatnonzero(mates >= 0)
+        if len(u) == 0:
             continue
-        u = np.array([np.flatnonzero(track_ids[i] == t)[0] for t in shared])
-        v = np.array([np.flatnonzero(track_ids[j] == t)[0] for t in shared])
+        v = mates[u]
         uv, visible = project_keypoints_from_gt(gt, names[i], names[j], feats[i]["keypoints"][u])
         err = np.linalg.norm(uv - feats[j]["keypoints"][v], axis=1)
         good += int(((err < px) & visible).sum())
-        total += len(shared)
+        total += len(u)
     return good / max(total, 1), total
 
 
