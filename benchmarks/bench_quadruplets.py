@@ -23,7 +23,10 @@ by the same test as the matches: what the track-based parts of CoMatcher are giv
 
 Why several RANSAC seeds: a method that changes one match changes the whole sequence of RANSAC
 samples, so with one seed a pair's pose error moves by RANSAC's own spread, which is not the
-method's doing; averaging over seeds takes most of that noise out of the differences.
+method's doing; averaging over seeds takes most of that noise out of the differences. On the
+repetitive scene a few pairs decide the AUC@5, each recovered by only some of the RANSAC runs, so
+the defaults are 20 quadruplets per set (the real scenes have fewer: four consecutive images)
+and 20 seeds per pair.
 
 Methods: LightGlue pairwise with all layers and with its default adaptivity (depth 0.95, width
 0.99, as the pipeline matches pairs); CoMatcher untrained (zero gates: Source/Target Cross are the
@@ -35,7 +38,7 @@ was largest.
 defaults), e.g. for a theta sweep. Features, tracks and LightGlue's matches are cached under
 ``--cache`` (delete it after changing those stages).
 
-    .venv/bin/python benchmarks/bench_quadruplets.py --split eval --per-set 10 --threads 1
+    .venv/bin/python benchmarks/bench_quadruplets.py --split eval --threads 1
     .venv/bin/python benchmarks/bench_quadruplets.py --split tune --comatcher '{}' \\
         '{"theta": [0.3, 0.7]}' '{"confident_mates": true}'
 """
@@ -238,12 +241,12 @@ def pairs_as_arrays(results: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, n
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--split", choices=sorted(SPLITS), default="eval")
-    parser.add_argument("--per-set", type=int, default=10, help="quadruplets per set")
+    parser.add_argument("--per-set", type=int, default=20, help="quadruplets per set")
     parser.add_argument("--keypoints", type=int, default=1024)
     parser.add_argument("--work", type=Path, default=Path("/tmp/groupmatch_quadruplets"))
     parser.add_argument("--cache", type=Path, default=ROOT / "out" / "bench_quads")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--ransac-seeds", type=int, default=5, help="RANSAC runs per pair")
+    parser.add_argument("--ransac-seeds", type=int, default=20, help="RANSAC runs per pair")
     parser.add_argument("--sets", nargs="*", default=None, help="default: all of the split")
     parser.add_argument(
         "--comatcher", nargs="*", default=DEFAULT_VARIANTS, help="CoMatcher confs (JSON)"
