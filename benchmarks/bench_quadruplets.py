@@ -65,7 +65,7 @@ from groupmatch.models.comatcher import CoMatcher, group_inputs
 from groupmatch.models.lightglue import LightGlue, match_pair
 from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints
-from groupmatch.tracks import mate_table, track_mates
+from groupmatch.tracks import track_links
 
 ROOT = Path(__file__).resolve().parents[1]
 DATASETS = ROOT.parent / "shared" / "datasets"
@@ -208,16 +208,12 @@ def track_precision(
 ) -> tuple[int, int]:
     """(correct, total) over the pairs of observations that share an intra-group track, each
     pair of sources once, checked as the matches are (``correct_matches``)."""
-    table = track_mates(tracks)
     correct = total = 0
-    for i in range(len(tracks)):
-        for j in range(i + 1, len(tracks)):
-            mates = mate_table(tracks, i, j, table)
-            u = np.flatnonzero(mates >= 0)
-            pair_depths = None if depths is None else (depths[i], depths[j])
-            x0, x1 = feats[i]["keypoints"][u], feats[j]["keypoints"][mates[u]]
-            correct += int(correct_matches(x0, x1, g[i], g[j], pair_depths).sum())
-            total += len(u)
+    for i, j, u, v in track_links(tracks):
+        pair_depths = None if depths is None else (depths[i], depths[j])
+        x0, x1 = feats[i]["keypoints"][u], feats[j]["keypoints"][v]
+        correct += int(correct_matches(x0, x1, g[i], g[j], pair_depths).sum())
+        total += len(u)
     return correct, total
 
 

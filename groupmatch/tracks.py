@@ -21,7 +21,8 @@ stays in the set it was already in (or in none: -1).
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from itertools import combinations, permutations
 from pathlib import Path
 
 import h5py
@@ -182,6 +183,20 @@ def mate_table(
     if mates.shape[1] == 0:
         return np.full(len(t), -1, np.int64)
     return np.where(t >= 0, mates[j][np.maximum(t, 0)], -1)
+
+
+def track_links(
+    track_ids: Sequence[np.ndarray], ordered: bool = False
+) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
+    """Every pair of observations that share a track, per member pair: ``(i, j, u, v)`` with
+    ``u`` (K,) keypoints of member i and ``v`` (K,) their mates in member j, ``i < j`` (both
+    orders with ``ordered``); member pairs without a shared track are skipped."""
+    table = track_mates(track_ids)
+    for i, j in (permutations if ordered else combinations)(range(len(track_ids)), 2):
+        mates = mate_table(track_ids, i, j, table)
+        u = np.flatnonzero(mates >= 0)
+        if len(u):
+            yield i, j, u, mates[u]
 
 
 def mate(track_ids: Sequence[np.ndarray], i: int, u: int, j: int) -> int:

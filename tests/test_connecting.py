@@ -1,7 +1,5 @@
 """Connecting: member pairs matched, verified and merged into tracks that are truly consistent."""
 
-import itertools
-
 import numpy as np
 import pytest
 
@@ -10,19 +8,13 @@ from groupmatch.features import extract
 from groupmatch.io import read_features, read_matches
 from groupmatch.matching import NearestNeighborMatcher
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints_from_gt
-from groupmatch.tracks import mate_table, read_tracks, track_mates
+from groupmatch.tracks import read_tracks, track_links
 
 
 def track_precision(names, feats, track_ids, gt, px=3.0):
     """Fraction of observation pairs in one track that truly correspond within ``px``."""
     good = total = 0
-    table = track_mates(track_ids)
-    for i, j in itertools.permutations(range(len(names)), 2):
-        mates = mate_table(track_ids, i, j, table)
-        u = np.flatnonzero(mates >= 0)
-        if len(u) == 0:
-            continue
-        v = mates[u]
+    for i, j, u, v in track_links(track_ids, ordered=True):
         uv, visible = project_keypoints_from_gt(gt, names[i], names[j], feats[i]["keypoints"][u])
         err = np.linalg.norm(uv - feats[j]["keypoints"][v], axis=1)
         good += int(((err < px) & visible).sum())

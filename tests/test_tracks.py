@@ -18,6 +18,7 @@ from groupmatch.tracks import (
     mate,
     mate_table,
     read_tracks,
+    track_links,
     track_mates,
     track_stats,
     write_tracks,
@@ -273,6 +274,16 @@ def test_mates_equal_brute_force():
                 np.testing.assert_array_equal(mate_table(tracks, i, j), expected)
                 np.testing.assert_array_equal(mate_table(tracks, i, j, table), expected)
                 assert [mate(tracks, i, u, j) for u in range(nk[i])] == expected
+
+
+def test_track_links_list_every_shared_observation_pair():
+    # tracks: 0 = {A0, B1, C0}, 1 = {A2, B0}, 2 = {C1} (alone); B has no keypoint 2 in a track
+    tracks = [np.array([0, -1, 1]), np.array([1, 0, -1]), np.array([0, 2])]
+    got = [(i, j, u.tolist(), v.tolist()) for i, j, u, v in track_links(tracks)]
+    assert got == [(0, 1, [0, 2], [1, 0]), (0, 2, [0], [0]), (1, 2, [1], [0])]
+    both = [(i, j, u.tolist(), v.tolist()) for i, j, u, v in track_links(tracks, ordered=True)]
+    assert len(both) == 6 and (1, 0, [0, 1], [2, 0]) in both and (2, 0, [0], [0]) in both
+    assert list(track_links([np.array([-1]), np.array([-1, -1])])) == []
 
 
 def test_track_mates_rejects_two_keypoints_in_one_track():
