@@ -1,5 +1,5 @@
 """Interruptions and repeat runs: SIGKILL at several stages, then a rerun that finishes with the
-same model as an uninterrupted run; two runs give byte-identical matches."""
+same model as an uninterrupted run; two single-threaded runs give byte-identical matches."""
 
 import hashlib
 import os
@@ -32,8 +32,11 @@ def command(images: Path, out: Path) -> list[str]:
     ]
 
 
-def run_to_end(images: Path, out: Path) -> None:
-    result = subprocess.run(command(images, out), capture_output=True, text=True, timeout=900)
+def run_to_end(images: Path, out: Path, threads: int | None = None) -> None:
+    env = None if threads is None else {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    result = subprocess.run(
+        command(images, out), capture_output=True, text=True, timeout=900, env=env
+    )
     assert result.returncode == 0, result.stderr[-2000:]
 
 
@@ -86,13 +89,16 @@ def reference(small_scene, tmp_path_factory):
     return out
 
 
-def test_two_runs_are_identical(small_scene, reference, tmp_path):
-    run_to_end(small_scene, tmp_path / "out")
+def test_two_runs_are_identical(small_scene, tmp_path):
+    # One thread: with several, the matchers' scores can differ in their last digits between
+    # processes (about one in 16 here; README, Reliability), which a byte comparison would see.
+    first, second = tmp_path / "first", tmp_path / "second"
+    run_to_end(small_scene, first, threads=1)
+    run_to_end(small_scene, second, threads=1)
     for name in ("matches.h5", "features.h5", "overlap.npy", "pairs.txt", "groups.json"):
-        assert md5(tmp_path / "out" / name) == md5(reference / name), name
+        assert md5(second / name) == md5(first / name), name
     assert (
-        model_signature(tmp_path / "out" / "sparse" / "0")[:2]
-        == model_signature(reference / "sparse" / "0")[:2]
+        model_signature(second / "sparse" / "0")[:2] == model_signature(first / "sparse" / "0")[:2]
     )
 
 
