@@ -301,6 +301,7 @@ def main() -> None:
                     model, feats[target], src_feats, tracks
                 )
             depth_t = g[0]["depth"]() if g[0]["depth"] else None
+            # each depth map is read once per quadruplet, for the tracks and every method
             src_depths = None if depth_t is None else [x["depth"]() for x in g[1:]]
             track_counts += track_precision(tracks, src_feats, g[1:], src_depths)
             for method, (pair_matches, stop) in results.items():
@@ -312,7 +313,7 @@ def main() -> None:
                     stats[method]["err"].append(
                         [pose_error(verify_pair(*pair_inputs, 4.0, r), g0, g[0]) for r in seeds]
                     )
-                    depths = None if depth_t is None else (g0["depth"](), depth_t)
+                    depths = None if depth_t is None else (src_depths[s], depth_t)
                     ok = correct_matches(
                         f0["keypoints"][matches[:, 0]],
                         f1["keypoints"][matches[:, 1]],

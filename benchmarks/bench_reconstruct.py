@@ -36,6 +36,7 @@ REAL_SCENES = ("fountain-P11", "Herz-Jesus-P8", "templeRing")
 SYNTH_SCENES = {"synth-occluded": ("occluded", 30, 0), "synth-repetitive": ("repetitive", 30, 0)}
 # Scenes for choosing settings (not run by default): other renders of the same presets.
 TUNE_SCENES = {"synth-occluded-seed1": ("occluded", 30, 1)}
+RENDERED_SCENES = {**SYNTH_SCENES, **TUNE_SCENES}  # name -> (preset, images, seed)
 
 
 def known_camera(gt_dir: Path) -> tuple[str | None, str | None]:
@@ -54,8 +55,8 @@ def known_camera(gt_dir: Path) -> tuple[str | None, str | None]:
 
 
 def scene_dirs(name: str, work: Path) -> tuple[Path, Path]:
-    if name in SYNTH_SCENES or name in TUNE_SCENES:
-        preset, n, seed = {**SYNTH_SCENES, **TUNE_SCENES}[name]
+    if name in RENDERED_SCENES:
+        preset, n, seed = RENDERED_SCENES[name]
         out = work / name
         if not (out / "gt").is_dir():
             synthesize(out, num_images=n, seed=seed, preset=preset)
