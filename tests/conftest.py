@@ -10,6 +10,19 @@ ROOT = Path(__file__).resolve().parents[1]
 DATASETS = ROOT.parent / "shared" / "datasets"
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """Torch on one thread for a module's tests. The test machines' cores are shared, and
+    oversubscribed threads make torch many times slower. One thread also makes LightGlue's scores
+    the same in every process (README, Reliability)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def dataset(name: str) -> Path:
     path = DATASETS / name
     if not path.is_dir():

@@ -36,13 +36,7 @@ FULL = {"depth_confidence": -1, "width_confidence": -1}  # CoMatcher without ada
 OUT_KEYS = ("matches0", "matches1", "matching_scores0", "matching_scores1", "log_assignment")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """The test machines' cores are shared: oversubscribed threads make torch many times slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def subset(f: dict, n: int) -> dict:

@@ -7,7 +7,6 @@ import sys
 from functools import partial
 
 import pytest
-import torch
 
 from groupmatch.config import load_config
 from groupmatch.errors import GroupmatchError
@@ -90,22 +89,16 @@ def _md5(path) -> str:
 
 
 @pytest.mark.slow
-def test_reconstruction_on_ray_writes_the_same_files(ray_instance, scene, tmp_path):
-    from groupmatch.pipeline import reconstruct
-
-    summaries = {}
-    threads = torch.get_num_threads()
+def test_reconstruction_on_ray_writes_the_same_files(ray_instance, scene, tmp_path, one_thread):
     # Ray gives each task one CPU (one thread); with several threads the matchers' scores can
     # differ in their last digits between processes (README, Reliability), so the local run
     # uses one thread too and the files must be byte-identical.
-    torch.set_num_threads(1)
-    try:
-        for kind in ("local", "ray"):
-            overrides = {"features": {"max_keypoints": 256}, "executor": {"type": kind}}
-            config = load_config(None, overrides)
-            summaries[kind] = reconstruct(scene, tmp_path / kind, config, progress=False)
-    finally:
-        torch.set_num_threads(threads)
+    from groupmatch.pipeline import reconstruct
+
+    summaries = {}
+    for kind in ("local", "ray"):
+        config = load_config(None, {"features": {"max_keypoints": 256}, "executor": {"type": kind}})
+        summaries[kind] = reconstruct(scene, tmp_path / kind, config, progress=False)
     assert summaries["local"]["groups"] < 8  # groupwise passes ran, not only pairwise matching
     for name in ("features.h5", "overlap.npy", "pairs.txt", "groups.json", "tracks.h5"):
         assert _md5(tmp_path / "local" / name) == _md5(tmp_path / "ray" / name), name

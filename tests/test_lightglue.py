@@ -53,13 +53,7 @@ def subset(f: dict, n: int) -> dict:
     return {**f, "keypoints": f["keypoints"][:n], "descriptors": f["descriptors"][:n]}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """The test machines' cores are shared: oversubscribed threads make torch many times slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
