@@ -180,10 +180,12 @@ def extract(images, out, features, max_keypoints, resize_max, device, quiet):
 def evaluate(model, gt, as_json):
     """Compare the COLMAP model in MODEL with the ground truth in GT."""
     from groupmatch.evaluate import evaluate as run
+    from groupmatch.mapping import finite_or_none
 
     metrics = run(model, gt)
-    if as_json:
-        click.echo(json.dumps(metrics, indent=2))
+    if as_json:  # strict JSON: undefined errors (inf, nan) are null
+        safe = {k: finite_or_none(v) if isinstance(v, float) else v for k, v in metrics.items()}
+        click.echo(json.dumps(safe, indent=2, allow_nan=False))
         return
     click.echo(
         f"registered {metrics['registered']}/{metrics['total']}, "
@@ -236,9 +238,11 @@ def synth(out, num_images, seed, preset, textures, size):
 @friendly_errors
 def overlap(out, min_overlap, top_k, overwrite):
     """Estimate co-visibility from OUT/features.h5: overlap.npy, images.txt, pairs.txt."""
+    from groupmatch.config import load_config
     from groupmatch.io import read_pairs
     from groupmatch.retrieval import run as run_retrieval
 
+    load_config(None, _overrides(pairs__min_overlap=min_overlap, pairs__top_k=top_k))  # ranges
     features = out / "features.h5"
     if not features.is_file():
         raise GroupmatchError(f"{features} does not exist: run 'groupmatch extract IMAGES {out}'")
@@ -307,7 +311,9 @@ def group(
 ):
     """Partition images into groups (the paper's Algorithm 1) from an overlap matrix."""
     from groupmatch.grouping import read_groups, run, summarize_groups
+    from groupmatch.io import check_output_file
 
+    check_output_file(output, "-o")
     path = run(
         overlap_path,
         names_path,

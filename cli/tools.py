@@ -43,6 +43,14 @@ def viz():
     """Pictures of a run: matches of a pair, groups, track lengths."""
 
 
+def _check_output(output: Path) -> None:
+    """Refuse an ``-o`` that cannot take the picture before drawing it (``write_png`` makes
+    missing folders)."""
+    from groupmatch.io import check_output_file
+
+    check_output_file(output, "-o", make_parents=True)
+
+
 def _save(image, output: Path) -> None:
     from groupmatch.viz import write_png
 
@@ -63,6 +71,7 @@ def viz_matches(out, name0, name1, output, image_dir, seed, max_width, color):
     """The matches of NAME0 and NAME1, inliers coloured by score, outliers in red."""
     from groupmatch.viz import matches_figure
 
+    _check_output(output)
     fig, stats = matches_figure(
         out, name0, name1, image_dir, seed=seed, max_width=max_width, gray=not color
     )
@@ -79,6 +88,7 @@ def viz_groups(out, output, size):
     """The overlap matrix in group order beside the co-visibility graph."""
     from groupmatch.viz import groups_figure
 
+    _check_output(output)
     fig, stats = groups_figure(out, size)
     click.echo(f"{stats['images']} images, {stats['groups']} groups, {stats['edges']} edges")
     _save(fig, output)
@@ -102,6 +112,7 @@ def viz_tracks(out, name, output, image_dir, source, model):
     """NAME's keypoints coloured by the number of images of their track."""
     from groupmatch.viz import tracks_figure
 
+    _check_output(output)
     fig, stats = tracks_figure(out, name, image_dir, source=source, model=model)
     click.echo(
         f"{stats['tracked']} of {stats['keypoints']} keypoints in tracks, "

@@ -59,6 +59,50 @@ def parse_camera(model: str | None, params: str | None) -> KnownCamera | None:
     return KnownCamera(model, values)
 
 
+def check_camera(known: KnownCamera, width: int, height: int) -> None:
+    """Refuse ``--camera-params`` that COLMAP's mapper would reject for images of ``width`` x
+    ``height``: a focal length not positive or outside its ratio to the image size, a
+    principal point outside the image, distortion beyond its limit."""
+    cam = pycolmap.Camera(model=known.model, width=width, height=height, params=list(known.params))
+    names = [n.strip() for n in cam.params_info.split(",")]
+    limits = pycolmap.IncrementalMapperOptions()
+    lo, hi = limits.min_focal_length_ratio, limits.max_focal_length_ratio
+    size = f"{width}x{height}"
+    for i in cam.focal_length_idxs():
+        f = known.params[i]
+        if f <= 0:
+            raise GroupmatchError(
+                f"--camera-params: focal length {names[i]} = {f:g} must be positive: give it in "
+                f"pixels of the {size} images"
+            )
+        if not lo <= f / max(width, height) <= hi:
+            raise GroupmatchError(
+                f"--camera-params: focal length {names[i]} = {f:g} is {f / max(width, height):.3g}"
+                f" x the longest side of the {size} images; COLMAP's mapper takes {lo:g} to "
+                f"{hi:g} x: give it in pixels of these images"
+            )
+    pp = cam.principal_point_idxs()
+    if pp:
+        cx, cy = (known.params[i] for i in pp)
+        if not (0 <= cx <= width and 0 <= cy <= height):
+            raise GroupmatchError(
+                f"--camera-params: principal point ({cx:g}, {cy:g}) lies outside the {size} "
+                f"images: give {names[pp[0]]} in [0, {width}] and {names[pp[1]]} in [0, {height}]"
+            )
+    for i in cam.extra_params_idxs():
+        if abs(known.params[i]) > limits.max_extra_param:
+            raise GroupmatchError(
+                f"--camera-params: {names[i]} = {known.params[i]:g} is beyond what COLMAP's "
+                f"mapper accepts for {known.model} (|{names[i]}| <= {limits.max_extra_param:g}): "
+                "check the value and its order"
+            )
+    if cam.has_bogus_params(lo, hi, limits.max_extra_param):
+        raise GroupmatchError(
+            f"--camera-params {known.params} are not accepted by COLMAP's mapper for {size} "
+            f"images ({cam.params_info}): check the values and their order"
+        )
+
+
 def make_cameras(
     image_dir: Path, names: list[str], sizes: dict[str, tuple[int, int]], known: KnownCamera | None
 ) -> tuple[list[pycolmap.Camera], dict[str, int]]:

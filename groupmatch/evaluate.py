@@ -110,6 +110,11 @@ def poses(rec: pycolmap.Reconstruction, registered_only: bool = True):
     return R, t, C
 
 
+def _examples(rec: pycolmap.Reconstruction, count: int = 2) -> str:
+    names = sorted(image.name for image in rec.images.values())
+    return ", ".join(names[:count]) + (", ..." if len(names) > count else "") if names else "none"
+
+
 def evaluate(model_dir: Path | str, gt_dir: Path | str) -> dict:
     """Metrics of the model in ``model_dir`` against the ground truth in ``gt_dir``.
 
@@ -125,6 +130,12 @@ def evaluate(model_dir: Path | str, gt_dir: Path | str) -> dict:
     R_est, t_est, C_est = poses(model)
     R_est = {k: v for k, v in R_est.items() if k in R_gt}
     common = sorted(R_est)
+    if not set(R_gt) & {image.name for image in model.images.values()}:
+        raise GroupmatchError(
+            f"model {model_dir} and ground truth {gt_dir} share no image name (model: "
+            f"{_examples(model)}; ground truth: {_examples(gt)}): pass the ground truth of "
+            "these images"
+        )
     stats = model_stats(model, len(R_gt))
     stats["registered"] = len(common)
     centres = np.stack(list(C_gt.values()))

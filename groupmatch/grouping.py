@@ -317,14 +317,22 @@ def load_overlap(path: Path | str) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise GroupmatchError(f"overlap file {path} does not exist")
+    fix = "not real numbers: save the N x N matrix as floats, np.save(path, m.astype(np.float32))"
     try:
         arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as exc:
+    except Exception as exc:  # a mangled header raises many kinds (ValueError, TokenError, ...)
+        # numpy calls anything without the .npy header a pickle; neither is ever unpickled
+        if "Object arrays" in str(exc) or path.read_bytes()[:1] == b"\x80":
+            raise GroupmatchError(f"overlap file {path} holds Python objects, {fix}") from None
+        reason = "not a .npy file" if "pickle" in str(exc) else f"{type(exc).__name__}: {exc}"
         raise GroupmatchError(
-            f"overlap file {path} cannot be read as a .npy array ({type(exc).__name__}: {exc})"
+            f"overlap file {path} cannot be read as a .npy array ({reason})"
         ) from None
     if not isinstance(arr, np.ndarray):  # an .npz archive
         raise GroupmatchError(f"overlap file {path} is not a single .npy array")
+    if arr.dtype.kind not in "biuf":
+        what = "complex numbers" if arr.dtype.kind == "c" else f"{arr.dtype} values"
+        raise GroupmatchError(f"overlap file {path} holds {what}, {fix}")
     return arr
 
 

@@ -78,6 +78,17 @@ def read_image(path: Path | str, grayscale: bool = False) -> np.ndarray:
     return decode_image(read_image_bytes(path), path, grayscale)
 
 
+def first_image_size(image_dir: Path | str, names: list[str]) -> tuple[int, int]:
+    """(width, height) of the first image of ``names`` that can be read, as it is decoded."""
+    for name in names:
+        try:
+            image = read_image(Path(image_dir) / name, grayscale=True)
+        except GroupmatchError:
+            continue
+        return image.shape[1], image.shape[0]
+    raise GroupmatchError(f"none of the {len(names)} images in {image_dir} can be read")
+
+
 def find_duplicates(image_dir: Path | str, names: list[str]) -> dict[str, str]:
     """Files whose bytes equal an earlier file's: {duplicate name: first name}."""
     image_dir = Path(image_dir)

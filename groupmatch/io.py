@@ -29,6 +29,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .errors import GroupmatchError
+
 FEATURE_KEYS = ("keypoints", "descriptors", "scores", "image_size")
 
 
@@ -53,6 +55,50 @@ def atomic_h5(path: Path | str) -> Iterator[h5py.File]:
         tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, path)
+
+
+def atomic_write(path: Path | str, data: bytes | str) -> Path:
+    """Write ``data`` to ``path`` through a temporary name and a rename; a failure leaves
+    neither a half-written file nor the temporary, and is a GroupmatchError naming the file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        if isinstance(data, str):
+            tmp.write_text(data, encoding="utf-8")
+        else:
+            tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise GroupmatchError(f"cannot write {path}: {exc.strerror}: choose another path") from None
+    return path
+
+
+def check_output_file(path: Path | str, what: str, make_parents: bool = False) -> Path:
+    """Refuse, before any work, an output path that cannot take a file: a folder, a missing
+    parent (unless ``make_parents``: then the nearest existing one), one that is a file or is
+    read-only. ``what`` names the path in the message, e.g. ``"-o"``."""
+    path = Path(path)
+    if path.is_dir():
+        raise GroupmatchError(
+            f"{what} {path} is a folder: give a file name in it, e.g. {path}/NAME"
+        )
+    parent = path.parent
+    while make_parents and not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise GroupmatchError(
+            f"{what} {path}: {parent} is a file, not a folder: choose another path"
+        )
+    if not parent.is_dir():
+        raise GroupmatchError(
+            f"{what} {path}: the folder {parent} does not exist: create it or choose another path"
+        )
+    if not os.access(parent, os.W_OK):
+        raise GroupmatchError(
+            f"{what} {path}: the folder {parent} is not writable: choose another path"
+        )
+    return path
 
 
 def _walk_groups(fd: h5py.File, required: tuple[str, ...]) -> list[str]:
@@ -135,6 +181,8 @@ def read_matches_of_pairs(
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """:func:`read_matches` for many pairs, opening the file once."""
     out = []
+    if not pairs:  # nothing to read: the file need not exist
+        return out
     with h5py.File(path, "r") as fd:
         for name0, name1 in pairs:
             found = find_pair(fd, name0, name1)
@@ -184,7 +232,4 @@ def _quote(name: str) -> str:
 def write_pairs(path: Path | str, pairs: list[tuple[str, str]]) -> None:
     """Write hloc's pairs file atomically; names with white space or quotes are shell-quoted
     (hloc itself cannot read such names)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(f"{_quote(a)} {_quote(b)}\n" for a, b in pairs), encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write(path, "".join(f"{_quote(a)} {_quote(b)}\n" for a, b in pairs))

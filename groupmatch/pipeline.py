@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .colmap_db import build_database, cameras_by_name, parse_camera
+from .colmap_db import build_database, cameras_by_name, check_camera, parse_camera
 from .config import Config, diff_configs, read_saved_config, save_config
 from .errors import GroupmatchError
 from .features import extract
-from .images import list_images
+from .images import first_image_size, list_images
 from .io import read_pairs, write_pairs
 from .mapping import MAPPERS, finite_or_none, model_stats
 from .mapping import reconstruct as reconstruct_models
@@ -264,6 +264,11 @@ def read_pairs_file(path: str | None, names: set[str]) -> list[tuple[str, str]]:
         if a != b and key not in seen:
             seen.add(key)
             out.append((a, b))
+    if not out:
+        raise GroupmatchError(
+            f"pairs file {path} holds no pair of two different images: list at least one "
+            "'name0 name1' line"
+        )
     return out
 
 
@@ -313,6 +318,27 @@ def make_comatcher(config: Config):
     )
 
 
+def check_weights(config: Config) -> None:
+    """Open ``--weights`` (``torch.load(weights_only=True)``) and check its layout by building,
+    on the CPU, the model that takes it: before any stage runs, not after hours of features."""
+    path = config.matcher.weights
+    if not path or config.matcher.type == "nn":
+        return
+    cpu = replace(config, device="cpu")
+    try:
+        if config.matcher.type == "comatcher":
+            make_comatcher(cpu)
+        else:
+            make_pairwise_matcher(cpu)
+    except GroupmatchError as exc:
+        if str(path) in str(exc):
+            raise
+        kind = "CoMatcher's multi-view" if config.matcher.type == "comatcher" else "LightGlue's"
+        raise GroupmatchError(
+            f"--weights {path}: {exc}: pass a checkpoint of {kind} weights"
+        ) from None
+
+
 def reconstruct(
     image_dir: Path | str,
     out_dir: Path | str,
@@ -333,8 +359,13 @@ def reconstruct(
         )
     if config.image_list:
         names = read_image_list(config.image_list, names)
+    if known_camera is not None:
+        check_camera(known_camera, *first_image_size(image_dir, names))
     if config.mapping.mapper not in MAPPERS:
         raise GroupmatchError(f"unknown mapper {config.mapping.mapper!r}: use {', '.join(MAPPERS)}")
+    if config.pairs.mode == "file":  # checked now, not after the features
+        read_pairs_file(config.pairs.file, set(names))
+    check_weights(config)
     prepare_output(image_dir, out_dir, config, overwrite)
     with log_to_file(out_dir / "log.txt"), native_log_to_file(out_dir / "log.txt"):
         logger.debug("reconstruct %s -> %s: %s", image_dir, out_dir, config.to_dict())

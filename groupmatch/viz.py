@@ -8,7 +8,6 @@ COLMAP's convention (centre of the top-left pixel at (0.5, 0.5)), drawn at subpi
 from __future__ import annotations
 
 import colorsys
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from .errors import GroupmatchError
 from .export import image_dir_of, load_model
 from .grouping import build_graph, read_groups, read_names, summarize_groups, validate_overlap
 from .images import read_image
-from .io import list_feature_names, read_features, read_matches
+from .io import atomic_write, list_feature_names, read_features, read_matches
 from .tracks import list_track_groups, read_tracks
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -90,10 +89,7 @@ def write_png(path: Path | str, image: np.ndarray) -> Path:
     if not ok:
         raise GroupmatchError(f"cannot encode the picture for {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data.tobytes())
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, data.tobytes())
 
 
 def _fit(image: np.ndarray, height: int) -> tuple[np.ndarray, float]:

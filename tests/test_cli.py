@@ -129,3 +129,220 @@ def test_sift_with_a_learned_matcher_is_refused_up_front(tmp_path, sample_founta
     assert result.exit_code == 2
     assert "--matcher comatcher needs DISK features" in _last_line(result)
     assert not (tmp_path / "out").exists()
+
+
+def _no_temporaries(folder):
+    return not [p for p in folder.rglob("*") if ".tmp" in p.name]
+
+
+@pytest.mark.parametrize(
+    "output, message",
+    [
+        ("missing/dir/g.json", "the folder {tmp}/missing/dir does not exist: create it"),
+        ("folder", "-o {tmp}/folder is a folder: give a file name in it"),
+    ],
+)
+def test_group_output_that_cannot_take_the_file(tmp_path, output, message):
+    np.save(tmp_path / "o.npy", np.eye(3))
+    (tmp_path / "folder").mkdir()
+    result = run("group", "--overlap", tmp_path / "o.npy", "-o", tmp_path / output)
+    assert result.exit_code == 2
+    assert _last_line(result).startswith("error: -o ")
+    assert message.format(tmp=tmp_path) in _last_line(result)
+    assert _no_temporaries(tmp_path) and not (tmp_path / "missing").exists()
+    assert list((tmp_path / "folder").iterdir()) == []
+
+
+@pytest.mark.parametrize("command", [["matches", "a.png", "b.png"], ["groups"], ["tracks", "a"]])
+def test_viz_output_folder_is_refused_before_drawing(tmp_path, command):
+    (tmp_path / "folder").mkdir()
+    result = run("viz", command[0], tmp_path / "out", *command[1:], "-o", tmp_path / "folder")
+    assert result.exit_code == 2
+    assert f"error: -o {tmp_path / 'folder'} is a folder" in _last_line(result)
+    assert _no_temporaries(tmp_path) and not (tmp_path / "folder.tmp").exists()
+
+
+@pytest.mark.parametrize(
+    "content, kind",
+    [
+        ("complex", "complex numbers"),
+        ("objects", "Python objects"),
+        ("pickle", "Python objects"),
+        ("strings", "<U1 values"),
+    ],
+)
+def test_group_overlap_that_is_not_real_numbers(tmp_path, content, kind):
+    import pickle
+
+    path = tmp_path / "o.npy"
+    if content == "complex":
+        np.save(path, np.eye(2) * (1 + 1j))
+    elif content == "objects":
+        np.save(path, np.array([{"a": 1}, None], dtype=object), allow_pickle=True)
+    elif content == "pickle":
+        path.write_bytes(pickle.dumps([[1.0, 0.0], [0.0, 1.0]]))
+    else:
+        np.save(path, np.array(["a", "b"]))
+    result = run("group", "--overlap", path, "-o", tmp_path / "g.json")
+    assert result.exit_code == 2
+    assert _last_line(result) == (
+        f"error: overlap file {path} holds {kind}, not real numbers: save the N x N matrix as "
+        "floats, np.save(path, m.astype(np.float32))"
+    )
+    assert "Warning" not in result.output and not (tmp_path / "g.json").exists()
+
+
+@pytest.mark.parametrize(
+    "model, params, message",
+    [
+        ("PINHOLE", "-920,920,512,341", "focal length fx = -920 must be positive"),
+        ("PINHOLE", "0,0,512,341", "focal length fx = 0 must be positive"),
+        ("PINHOLE", "920,920,1500,341", "principal point (1500, 341) lies outside the 1024x683"),
+        ("SIMPLE_PINHOLE", "3,512,341", "focal length f = 3 is 0.00293 x the longest side"),
+        ("OPENCV", "920,920,512,341,5,0,0,0", "k1 = 5 is beyond what COLMAP's mapper accepts"),
+    ],
+)
+def test_camera_params_without_sense(tmp_path, sample_fountain, model, params, message):
+    result = run(
+        "reconstruct",
+        sample_fountain / "images",
+        tmp_path / "out",
+        "--camera-model",
+        model,
+        f"--camera-params={params}",
+    )
+    assert result.exit_code == 2
+    assert _last_line(result).startswith("error: --camera-params: ")
+    assert message in _last_line(result)
+    assert not (tmp_path / "out").exists()  # refused before any stage
+
+
+@pytest.mark.parametrize("content", ["", "# a comment\n", "0000.jpg 0000.jpg\n"])
+def test_pairs_file_without_a_pair(tmp_path, sample_fountain, content):
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(content)
+    result = run("reconstruct", sample_fountain / "images", tmp_path / "out", "--pairs-file", pairs)
+    assert result.exit_code == 2
+    assert _last_line(result) == (
+        f"error: pairs file {pairs} holds no pair of two different images: list at least one "
+        "'name0 name1' line"
+    )
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("matcher", ["comatcher", "lightglue"])
+@pytest.mark.parametrize("weights", ["missing", "corrupt", "other"])
+def test_weights_are_checked_before_any_stage(tmp_path, sample_fountain, matcher, weights):
+    import torch
+
+    path = tmp_path / "w.pt"
+    if weights == "corrupt":
+        path.write_bytes(b"garbage" * 10)
+    elif weights == "other":
+        torch.save({"x": torch.zeros(2)}, path)
+    args = ["reconstruct", sample_fountain / "images", tmp_path / "out", "--matcher", matcher]
+    result = run(*args, "--weights", path)
+    assert result.exit_code == 2
+    expected = {
+        "missing": f"error: weights file {path} does not exist: check the path",
+        "corrupt": f"error: weights file {path} cannot be read (UnpicklingError): replace it",
+        "other": f"error: --weights {path}: ",
+    }[weights]
+    assert _last_line(result).startswith(expected)
+    assert not (tmp_path / "out").exists()  # before the features, not after them
+
+
+@pytest.mark.parametrize(
+    "flag, value, key", [("--min-overlap", 5, "pairs.min_overlap"), ("--top-k", 0, "pairs.top_k")]
+)
+def test_overlap_values_out_of_range(tmp_path, flag, value, key):
+    (tmp_path / "out").mkdir()
+    result = run("overlap", tmp_path / "out", flag, value)
+    assert result.exit_code == 2
+    assert _last_line(result).startswith(f"error: command line: {key} must be")
+    assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_synth_into_a_file(tmp_path):
+    path = tmp_path / "scene"
+    path.write_text("mine")
+    result = run("synth", path, "--images", 2, "--size", "64x48")
+    assert result.exit_code == 2
+    assert (
+        _last_line(result)
+        == f"error: {path} is a file: choose a folder (new or empty) for the scene"
+    )
+    assert path.read_text() == "mine"
+
+
+def test_synth_never_touches_a_user_file(tmp_path):
+    out = tmp_path / "userdir"
+    (out / "images").mkdir(parents=True)
+    (out / "images" / "123.png").write_bytes(b"my photo")
+    (out / "images" / "000.png").write_bytes(b"my other photo")
+    result = run("synth", out, "--images", 2, "--size", "64x48")
+    assert result.exit_code == 2
+    assert _last_line(result) == (
+        f"error: {out} holds 2 file(s) that synth did not write, e.g. {out}/images/000.png: "
+        "choose a new or empty folder (nothing was changed)"
+    )
+    assert sorted(p.name for p in out.rglob("*")) == ["000.png", "123.png", "images"]
+    assert (out / "images" / "000.png").read_bytes() == b"my other photo"
+
+
+def test_synth_reruns_into_its_own_folder_only(tmp_path):
+    out = tmp_path / "scene"
+    assert run("synth", out, "--images", 3, "--size", "64x48").exit_code == 0
+    assert run("synth", out, "--images", 2, "--size", "64x48").exit_code == 0
+    assert sorted(p.name for p in (out / "images").iterdir()) == ["000.png", "001.png"]
+    assert sorted(p.name for p in (out / "depth").iterdir()) == ["000.npy", "001.npy"]
+    (out / "images" / "notes.txt").write_text("mine")  # a user file makes it theirs
+    result = run("synth", out, "--images", 3, "--size", "64x48")
+    assert result.exit_code == 2
+    assert f"e.g. {out}/images/notes.txt" in _last_line(result)
+    assert (out / "images" / "notes.txt").read_text() == "mine"
+    assert not (out / "images" / "002.png").exists()
+
+
+def _renamed_ground_truth(gt, out, rename):
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(gt))
+    for image in rec.images.values():
+        image.name = rename(image.name)
+    out.mkdir()
+    rec.write_text(str(out))
+    return out
+
+
+def test_evaluate_without_common_images(tmp_path):
+    from groupmatch.synthetic import synthesize
+
+    scene = synthesize(tmp_path / "scene", 4, seed=1, size=(64, 48))
+    other = _renamed_ground_truth(scene / "gt", tmp_path / "other", lambda n: "x" + n)
+    for extra in ([], ["--json"]):
+        result = run("evaluate", scene / "gt", "--gt", other, *extra)
+        assert result.exit_code == 2
+        assert _last_line(result) == (
+            f"error: model {scene / 'gt'} and ground truth {other} share no image name (model: "
+            "000.png, 001.png, ...; ground truth: x000.png, x001.png, ...): pass the ground "
+            "truth of these images"
+        )
+
+
+def test_evaluate_json_is_strict_json(tmp_path):
+    import json
+
+    from groupmatch.synthetic import synthesize
+
+    scene = synthesize(tmp_path / "scene", 2, seed=1, size=(64, 48))
+    result = run("evaluate", scene / "gt", "--gt", scene / "gt", "--json")
+    assert result.exit_code == 0, result.output
+
+    def refuse(constant):
+        raise AssertionError(f"{constant} is not JSON")
+
+    metrics = json.loads(result.output, parse_constant=refuse)
+    # two images cannot be aligned: the rotation and centre errors are undefined
+    assert metrics["rot_err_median_deg"] is None and metrics["center_err_median"] is None
+    assert metrics["registered"] == 2 and metrics["auc5"] > 99

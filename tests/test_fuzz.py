@@ -135,3 +135,50 @@ def test_config_never_executes_tags(tmp_path, text):
     path.write_text(text)
     with pytest.raises(GroupmatchError, match="not valid YAML"):
         load_config(path)
+
+
+N_OVERLAPS = 300
+
+
+def test_overlap_loader_on_odd_arrays_and_bytes(tmp_path):
+    """``--overlap`` files: arrays of every dtype (complex, objects, strings, records) and mutated
+    .npy bytes either load as real numbers or give a one-line error; no warning, no unpickling."""
+    import io
+    import pickle
+    import warnings
+
+    from groupmatch.grouping import load_overlap
+
+    rnd = random.Random(2)
+    rng = np.random.default_rng(2)
+    arrays = [
+        rng.random((3, 3)).astype(np.float32),
+        np.eye(4, dtype=np.int64),
+        np.eye(2, dtype=bool),
+        np.eye(3) * (1 + 2j),
+        np.array([[None, 1], [2, "x"]], dtype=object),
+        np.array(["a", "b"]),
+        np.zeros(2, dtype=[("x", "f4"), ("y", "i4")]),
+    ]
+    seeds = []
+    for arr in arrays:
+        buf = io.BytesIO()
+        np.save(buf, arr, allow_pickle=True)
+        seeds.append(buf.getvalue())
+    seeds.append(pickle.dumps([[1.0, 0.0], [0.0, 1.0]]))
+    path = tmp_path / "o.npy"
+    outcomes = {"read": 0, "error": 0}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for n in range(N_OVERLAPS):
+            data = seeds[n % len(seeds)] if n < len(seeds) else _mutate(rnd.choice(seeds), rnd)
+            path.write_bytes(data)
+            try:
+                arr = load_overlap(path)
+            except GroupmatchError as exc:
+                assert str(path) in str(exc) and "\n" not in str(exc)
+                outcomes["error"] += 1
+            else:
+                assert arr.dtype.kind in "biuf"
+                outcomes["read"] += 1
+    assert outcomes["error"] > 0 and outcomes["read"] > 0, outcomes

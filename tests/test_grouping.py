@@ -386,7 +386,7 @@ def test_run_input_errors(tmp_path):
     with pytest.raises(GroupmatchError, match=r"overlap file .*bad\.npy cannot be read as a \.npy"):
         run(tmp_path / "bad.npy", None, out)
     np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
-    with pytest.raises(GroupmatchError, match=r"obj\.npy cannot be read as a \.npy"):
+    with pytest.raises(GroupmatchError, match=r"obj\.npy holds Python objects, not real numbers"):
         run(tmp_path / "obj.npy", None, out)
     np.savez(tmp_path / "arc.npz", o=np.eye(2))
     (tmp_path / "arc.npz").rename(tmp_path / "arc.npy")

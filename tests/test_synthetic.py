@@ -39,7 +39,7 @@ def test_determinism(tmp_path):
     b = _files(synthesize(tmp_path / "b", 3, seed=5, size=SIZE))
     c = _files(synthesize(tmp_path / "c", 3, seed=6, size=SIZE))
     assert sorted(a) == sorted(b) == sorted(c)
-    assert len(a) == 3 + 3 + 4  # images, depths, cameras/images/points3D/overlap
+    assert len(a) == 3 + 3 + 4 + 1  # images, depths, cameras/images/points3D/overlap, synth.json
     assert a == b
     for key in ("images/000.png", "depth/000.npy", "gt/images.txt"):
         assert a[key] != c[key]

@@ -9,6 +9,8 @@
     out_dir/gt/points3D.txt       no points
     out_dir/gt/overlap.npy        (N, N) float32, O[i, j] = fraction of image i's pixels visible
                                   in image j (rows/cols in sorted name order; not symmetric)
+    out_dir/synth.json            the files above: a folder holding any other file is refused,
+                                  and only these are ever replaced or removed by a rerun
 
 The scene is a closed room, so every pixel has a finite depth. The same arguments give
 byte-identical files.
@@ -16,12 +18,14 @@ byte-identical files.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..errors import GroupmatchError
+from ..io import atomic_write
 from .geometry import load_ground_truth, overlap_matrix, write_colmap_text
 from .render import render_view
 from .scene import PRESETS, build_scene, camera_poses
@@ -48,11 +52,40 @@ def _check_args(num_images, preset, size) -> None:
         raise GroupmatchError(f"size must be (width, height) with both >= 16 pixels, got {size}.")
 
 
-def _clear_stale(folder: Path, suffix: str, keep: set[str]) -> None:
-    """Remove outputs of an earlier run (numbered files only) that this run does not rewrite."""
-    for p in folder.glob(f"*{suffix}"):
-        if p.stem.isdigit() and p.name not in keep:
-            p.unlink()
+MANIFEST = "synth.json"  # the files synthesize wrote into the folder: only these are its own
+GT_FILES = ("gt/cameras.txt", "gt/images.txt", "gt/points3D.txt", "gt/overlap.npy")
+
+
+def _own_files(out_dir: Path) -> set[str] | None:
+    """The files an earlier ``synthesize`` wrote into ``out_dir`` (None: no readable manifest)."""
+    try:
+        files = json.loads((out_dir / MANIFEST).read_text(encoding="utf-8"))["files"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return set(files) if all(isinstance(f, str) for f in files) else None
+
+
+def _claim_folder(out_dir: Path, files: list[str]) -> None:
+    """Make ``out_dir`` ready for ``files``: refuse a file, or a folder holding anything an
+    earlier ``synthesize`` did not write; remove only that earlier output's files this run does
+    not rewrite, then record ``files`` (before writing them, so a cut-short run is still ours)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise GroupmatchError(f"{out_dir} is a file: choose a folder (new or empty) for the scene")
+    found = sorted(p.relative_to(out_dir).as_posix() for p in out_dir.rglob("*"))
+    own = _own_files(out_dir) or set()
+    own_dirs = {parent.as_posix() for f in own for parent in Path(f).parents} - {"."}
+    foreign = [f for f in found if f not in own and f not in own_dirs and f != MANIFEST]
+    if foreign:
+        files = [f for f in foreign if not (out_dir / f).is_dir()]
+        what = f"{len(files)} file(s)" if files else f"{len(foreign)} folder(s)"
+        raise GroupmatchError(
+            f"{out_dir} holds {what} that synth did not write, e.g. "
+            f"{out_dir / (files or foreign)[0]}: choose a new or empty folder (nothing was changed)"
+        )
+    for name in sorted(own - set(files)):
+        (out_dir / name).unlink(missing_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(out_dir / MANIFEST, json.dumps({"files": sorted(files)}, indent=1) + "\n")
 
 
 def synthesize(
@@ -79,6 +112,11 @@ def synthesize(
     digits = max(3, len(str(num_images - 1)))
     names = [f"{k:0{digits}d}.png" for k in range(num_images)]
     K = intrinsics(width, height)
+    depth_names = [Path(n).stem + ".npy" for n in names]
+    _claim_folder(
+        out_dir,
+        [*GT_FILES, *(f"images/{n}" for n in names), *(f"depth/{n}" for n in depth_names)],
+    )
     write_colmap_text(out_dir / "gt", K, width, height, poses, names)
     # Render from the poses as read back from the text files, so images and gt agree exactly.
     gt = load_ground_truth(out_dir)
@@ -86,15 +124,13 @@ def synthesize(
     image_dir, depth_dir = out_dir / "images", out_dir / "depth"
     image_dir.mkdir(parents=True, exist_ok=True)
     depth_dir.mkdir(parents=True, exist_ok=True)
-    _clear_stale(image_dir, ".png", set(names))
-    _clear_stale(depth_dir, ".npy", {Path(n).stem + ".npy" for n in names})
     depths = []
-    for name in names:
+    for name, depth_name in zip(names, depth_names, strict=True):
         g = gt[name]
         image, depth = render_view(scene, g["K"], g["R"], g["t"], width, height)
         if not cv2.imwrite(str(image_dir / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
             raise GroupmatchError(f"Could not write {image_dir / name}.", exit_code=1)
-        np.save(depth_dir / (Path(name).stem + ".npy"), depth)
+        np.save(depth_dir / depth_name, depth)
         depths.append(depth)
 
     stride = max(1, round(width / 160))
