@@ -5,13 +5,16 @@ Every GroupmatchError becomes one line on stderr and its exit code (2 for bad in
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
+import signal
 import sys
+import threading
 
 import click
 
-from groupmatch.errors import GroupmatchError
+from groupmatch.errors import GroupmatchError, Terminated
 
 logger = logging.getLogger("groupmatch")
 
@@ -30,19 +33,68 @@ def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
     logger.propagate = False
 
 
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM raises :class:`Terminated` (a KeyboardInterrupt) for the duration.
+
+    pycolmap is loaded first: its glog installs a SIGTERM handler that dumps a stack trace, which
+    this one replaces. An interrupt that lands where Python cannot raise it (a weakref callback,
+    a ``__del__``: "Exception ignored in ...") is not lost: it is raised again 10 ms later."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    # numpy before pycolmap: loaded first, pycolmap makes OpenCV's PNG writer crash (free())
+    import numpy  # noqa: F401
+    import pycolmap  # noqa: F401
+
+    swallowed: list[KeyboardInterrupt] = []
+    previous_hook = sys.unraisablehook
+
+    def raise_again(signum, frame):
+        if swallowed:
+            raise swallowed.pop()
+
+    def rearm(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            swallowed.append(unraisable.exc_value)
+            signal.setitimer(signal.ITIMER_REAL, 0.01)
+        else:
+            previous_hook(unraisable)
+
+    previous = {
+        signal.SIGTERM: signal.signal(signal.SIGTERM, _raise_terminated),
+        signal.SIGALRM: signal.signal(signal.SIGALRM, raise_again),
+    }
+    sys.unraisablehook = rearm
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        sys.unraisablehook = previous_hook
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
 def friendly_errors(func):
-    """Turn the library's errors into one-line messages and exit codes."""
+    """Turn the library's errors into one-line messages and exit codes; Ctrl-C and SIGTERM stop
+    cleanly (130 and 143) and leave a run that resumes."""
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
         setup_logging()
         try:
-            return func(*args, **kwargs)
+            with sigterm_as_interrupt():
+                return func(*args, **kwargs)
         except GroupmatchError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(exc.exit_code)
-        except KeyboardInterrupt:
-            click.echo("interrupted: rerun the same command to resume", err=True)
-            sys.exit(130)
+        except KeyboardInterrupt as exc:
+            stopped = "terminated" if isinstance(exc, Terminated) else "interrupted"
+            click.echo(f"{stopped}: rerun the same command to resume", err=True)
+            sys.exit(128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT))
 
     return wrapper

@@ -15,3 +15,8 @@ class GroupmatchError(Exception):
         super().__init__(message)
         if exit_code is not None:
             self.exit_code = exit_code
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C's KeyboardInterrupt so that every stage cleans up the same way
+    (temporaries removed, finished work committed) and the run resumes."""

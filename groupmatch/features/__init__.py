@@ -98,6 +98,14 @@ def extract(
     names = [n for n in names if n not in duplicates]
     done = set(list_feature_names(features_path))
     todo = [n for n in names if n not in done]
+    if todo and len(todo) < len(names):
+        logger.info(
+            "features: %d of %d images already in %s, extracting %d",
+            len(names) - len(todo),
+            len(names),
+            features_path.name,
+            len(todo),
+        )
     if todo:
         executor = executor or LocalExecutor()
         results = executor.map(
@@ -107,14 +115,21 @@ def extract(
         )
         bar = tqdm(total=len(todo), desc="features", unit="img", disable=not progress)
         for start in range(0, len(todo), CHUNK):
+            stopped = None
             with atomic_h5(features_path) as fd:
                 for name in todo[start : start + CHUNK]:
-                    status, value = next(results)
+                    try:
+                        status, value = next(results)
+                    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM: keep the images done
+                        stopped = exc
+                        break
                     if status == "ok":
                         write_features(fd, name, value)
                     else:
                         skipped.append((name, value))
                     bar.update()
+            if stopped is not None:
+                raise stopped
         bar.close()
     if skipped:
         logger.warning(
