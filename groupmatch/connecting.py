@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from .colmap_db import verify_pair
 from .config import ConnectingConfig
-from .io import atomic_h5, names_to_pair, write_matches
+from .io import atomic_h5, list_pairs_in_matches, names_to_pair, write_matches
 from .tracks import build_tracks, group_key, list_track_groups, write_tracks
 
 PairMatcher = Callable[[list[tuple[dict, dict]]], list[tuple[np.ndarray, np.ndarray]]]
@@ -98,8 +98,18 @@ def run(
     ``read(name)`` returns an image's features. Each group's tracks and its verified member
     pairs are committed together, so an interrupted run resumes at the first unfinished group.
     """
-    done = set(list_track_groups(tracks_path))
-    todo = [(k, g) for k, g in enumerate(groups) if len(g) > 1 and group_key(k) not in done]
+    # a group is done when its tracks and its member pairs' matches are both stored (matches.h5
+    # may have been deleted since)
+    with_tracks = set(list_track_groups(tracks_path))
+    stored = list_pairs_in_matches(matches_path)
+
+    def done(k: int, members: Sequence[str]) -> bool:
+        return group_key(k) in with_tracks and all(
+            names_to_pair(a, b) in stored or names_to_pair(b, a) in stored
+            for a, b in itertools.combinations(members, 2)
+        )
+
+    todo = [(k, g) for k, g in enumerate(groups) if len(g) > 1 and not done(k, g)]
     for k, members in tqdm(todo, desc="connecting", unit="group", disable=not progress):
         feats = [read(n) for n in members]
         cams = [cameras[n] for n in members] if cameras else None

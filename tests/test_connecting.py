@@ -87,3 +87,21 @@ def test_run_writes_tracks_and_verified_matches(group_features, tmp_path):
     assert same.mean() > 0.95
     with pytest.raises(KeyError):
         read_matches(matches, names[0], names[3])
+
+
+def test_a_group_whose_matches_are_gone_is_connected_again(group_features, tmp_path):
+    # tracks.h5 kept, matches.h5 deleted: the group is not done (it was a KeyError downstream)
+    names, feats, _ = group_features
+    lookup = dict(zip(names, feats, strict=True))
+    tracks, matches = tmp_path / "tracks.h5", tmp_path / "matches.h5"
+    matcher = NearestNeighborMatcher({"ratio_test": 0.8})
+    run([names[:3]], lookup.__getitem__, matcher, tracks, matches, progress=False)
+    before = read_matches(matches, names[0], names[2])
+    stamp = tracks.stat().st_mtime_ns
+    run([names[:3]], lookup.__getitem__, matcher, tracks, matches, progress=False)
+    assert tracks.stat().st_mtime_ns == stamp  # done: left alone
+    matches.unlink()
+    run([names[:3]], lookup.__getitem__, matcher, tracks, matches, progress=False)
+    for a, b in ((names[0], names[1]), (names[0], names[2]), (names[1], names[2])):
+        read_matches(matches, a, b)  # every member pair is back
+    np.testing.assert_array_equal(read_matches(matches, names[0], names[2])[0], before[0])
