@@ -150,25 +150,28 @@ def reconstruct(
 @click.option("--max-keypoints", type=int)
 @click.option("--resize-max", type=int)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Replace features made with other settings (and the later stages' files in OUT).",
+)
 @click.option("--quiet", is_flag=True)
 @friendly_errors
-def extract(images, out, features, max_keypoints, resize_max, device, quiet):
-    """Extract local features of IMAGES into OUT/features.h5 only."""
+def extract(images, out, features, max_keypoints, resize_max, device, overwrite, quiet):
+    """Extract local features of IMAGES into OUT/features.h5 only (resumes a stopped run)."""
     from groupmatch.config import load_config
-    from groupmatch.features import extract as run
+    from groupmatch.pipeline import extract_into
 
-    conf = load_config(
+    config = load_config(
         None,
         _overrides(
             features__type=features,
             features__max_keypoints=max_keypoints,
             features__resize_max=resize_max,
+            device=device,
         ),
-    ).features
-    out.mkdir(parents=True, exist_ok=True)
-    path, names, skipped = run(
-        images, out / "features.h5", vars(conf), device=device, progress=not quiet
     )
+    path, names, skipped = extract_into(images, out, config, overwrite, progress=not quiet)
     click.echo(f"{len(names)} images in {path}" + (f", {len(skipped)} skipped" if skipped else ""))
 
 
@@ -234,22 +237,25 @@ def synth(out, num_images, seed, preset, textures, size):
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--min-overlap", type=float, default=None, help="Pairs above this are matched.")
 @click.option("--top-k", type=int, default=None, help="Neighbours of each image checked.")
-@click.option("--overwrite", is_flag=True, help="Recompute even if the outputs are current.")
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Recompute, replacing an estimate made with other settings (and the later stages' "
+    "files in OUT).",
+)
 @friendly_errors
 def overlap(out, min_overlap, top_k, overwrite):
-    """Estimate co-visibility from OUT/features.h5: overlap.npy, images.txt, pairs.txt."""
-    from groupmatch.config import load_config
-    from groupmatch.io import read_pairs
-    from groupmatch.retrieval import run as run_retrieval
+    """Estimate co-visibility from OUT/features.h5: overlap.npy, images.txt, pairs.txt.
 
-    load_config(None, _overrides(pairs__min_overlap=min_overlap, pairs__top_k=top_k))  # ranges
-    features = out / "features.h5"
-    if not features.is_file():
-        raise GroupmatchError(f"{features} does not exist: run 'groupmatch extract IMAGES {out}'")
-    conf = {k: v for k, v in (("min_overlap", min_overlap), ("top_k", top_k)) if v is not None}
-    paths = run_retrieval(features, out, conf, overwrite=overwrite)
-    n = len(paths["images"].read_text().splitlines())
-    click.echo(f"{len(read_pairs(paths['pairs']))} pairs of {n} images in {paths['pairs']}")
+    Settings not given are those OUT recorded (the defaults for a new estimate)."""
+    from groupmatch.config import load_config
+    from groupmatch.pipeline import overlap_into
+
+    flags = _overrides(pairs__min_overlap=min_overlap, pairs__top_k=top_k)
+    load_config(None, flags)  # their ranges, before anything else
+    pairs = overlap_into(out, flags.get("pairs"), overwrite)
+    n = len((out / "images.txt").read_text(encoding="utf-8").splitlines())
+    click.echo(f"{len(pairs)} pairs of {n} images in {out / 'pairs.txt'}")
 
 
 @main.command()
@@ -297,6 +303,12 @@ def overlap(out, min_overlap, top_k, overwrite):
     default=Path("groups.json"),
     show_default=True,
 )
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="-o is a run's OUT/groups.json: replace groups made otherwise (and the later stages' "
+    "files there).",
+)
 @friendly_errors
 def group(
     overlap_path,
@@ -308,23 +320,26 @@ def group(
     score_norm,
     symmetrize,
     output,
+    overwrite,
 ):
-    """Partition images into groups (the paper's Algorithm 1) from an overlap matrix."""
+    """Partition images into groups (the paper's Algorithm 1) from an overlap matrix.
+
+    Into a run's OUT/groups.json, the rule of a rerun applies: groups made with other settings
+    or inputs are replaced only with --overwrite, which also removes the later stages' files."""
     from groupmatch.grouping import read_groups, run, summarize_groups
     from groupmatch.io import check_output_file
+    from groupmatch.pipeline import grouping_records
 
     check_output_file(output, "-o")
-    path = run(
-        overlap_path,
-        names_path,
-        output,
-        symmetrize=symmetrize,
-        theta_min=theta_min,
-        theta_max=theta_max,
-        max_size=max_size,
-        min_overlap=min_overlap,
-        score_norm=score_norm,
-    )
+    params = {
+        "theta_min": theta_min,
+        "theta_max": theta_max,
+        "max_size": max_size,
+        "min_overlap": min_overlap,
+        "score_norm": score_norm,
+    }
+    with grouping_records(output, overlap_path, names_path, symmetrize, params, overwrite):
+        path = run(overlap_path, names_path, output, symmetrize=symmetrize, **params)
     groups, _ = read_groups(path)
     click.echo(f"{summarize_groups(groups)}; written to {path}")
 

@@ -74,6 +74,21 @@ def atomic_write(path: Path | str, data: bytes | str) -> Path:
     return path
 
 
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def remove_outputs(out_dir: Path, names: tuple[str, ...] | list[str]) -> None:
+    """Delete the named files of groupmatch (and their temporaries) from ``out_dir``, nothing
+    else."""
+    for name in names:
+        for suffix in ("", ".tmp"):
+            _remove(Path(out_dir) / f"{name}{suffix}")
+
+
 def check_output_file(path: Path | str, what: str, make_parents: bool = False) -> Path:
     """Refuse, before any work, an output path that cannot take a file: a folder, a missing
     parent (unless ``make_parents``: then the nearest existing one), one that is a file or is

@@ -1,7 +1,9 @@
 """The ``reconstruct`` job: the stages in order, each skipping the work already in OUT.
 
-OUT holds only groupmatch's own files (``OUTPUT_FILES``); ``config.yaml`` marks it as a groupmatch
-output and decides whether a rerun may resume (same settings) or needs ``overwrite``.
+OUT holds only groupmatch's own files (``OUTPUT_FILES``); ``config.yaml`` (the last run's
+settings) or ``stages.json`` mark it as a groupmatch output. A rerun resumes: the stages whose
+settings did not change keep their files, the first one whose settings changed is redone with
+every stage after it (:mod:`.stages`); ``overwrite`` starts over.
 """
 
 from __future__ import annotations
@@ -9,9 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 import sys
-import time
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -19,20 +19,22 @@ from pathlib import Path
 import numpy as np
 
 from .colmap_db import build_database, cameras_by_name, check_camera, parse_camera
-from .config import Config, diff_configs, read_saved_config, save_config
+from .config import Config, load_config, read_saved_config, save_config
 from .errors import GroupmatchError
 from .features import extract
 from .images import first_image_size, list_images
-from .io import read_pairs, write_pairs
+from .io import atomic_write, read_pairs, remove_outputs, write_pairs
 from .mapping import MAPPERS, finite_or_none, model_stats
 from .mapping import reconstruct as reconstruct_models
 from .matching import FeatureCache, match_pairs
+from .stages import StageRecords, stage_settings
 
 logger = logging.getLogger("groupmatch")
 
 OUTPUT_FILES = (
     "config.yaml",
     "state.json",
+    "stages.json",
     "features.h5",
     "overlap.npy",
     "overlap.json",
@@ -48,22 +50,6 @@ OUTPUT_FILES = (
     "report",
     "log.txt",
 )
-# settings that do not change any output, so a rerun may change them and still resume
-RESUMABLE_KEYS = {"device", "executor.type", "executor.address", "executor.num_cpus"}
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
-
-
-def remove_outputs(out_dir: Path, names=OUTPUT_FILES) -> None:
-    """Delete groupmatch's own files (and their temporaries) from ``out_dir``, nothing else."""
-    for name in names:
-        for suffix in ("", ".tmp"):
-            _remove(out_dir / f"{name}{suffix}")
 
 
 def prepare_output(image_dir: Path, out_dir: Path, config: Config, overwrite: bool) -> None:
@@ -79,21 +65,34 @@ def prepare_output(image_dir: Path, out_dir: Path, config: Config, overwrite: bo
     contents = list(out_dir.iterdir()) if out_dir.is_dir() else []
     if contents and not overwrite:
         saved = read_saved_config(saved_path) if saved_path.exists() else None
-        if saved is None:
+        if saved is None and not StageRecords(out_dir).exists():
             raise GroupmatchError(
                 f"output folder {out_dir} is not empty and is not a groupmatch output: "
                 "choose an empty folder (or pass --overwrite to replace groupmatch's files there)"
             )
-        changed = [k for k in diff_configs(saved, config.to_dict()) if k not in RESUMABLE_KEYS]
-        if changed:
-            raise GroupmatchError(
-                f"{out_dir} holds a run with other settings ({', '.join(changed)} differ): "
-                "pass --overwrite to start over, or choose another output folder"
-            )
+        open_records(out_dir)  # before config.yaml is replaced: an older OUT's records from it
     if overwrite:
-        remove_outputs(out_dir)
+        remove_outputs(out_dir, OUTPUT_FILES)
     out_dir.mkdir(parents=True, exist_ok=True)
     save_config(config, saved_path)
+
+
+def open_records(out_dir: Path) -> StageRecords:
+    """OUT's stage records; an OUT written before they existed gets them from its config.yaml
+    (its files all agree with it: a run with other settings was refused then)."""
+    records = StageRecords(out_dir)
+    saved_path, summary_path = out_dir / "config.yaml", out_dir / "summary.json"
+    if not records.exists() and saved_path.exists():
+        try:
+            saved = load_config(None, read_saved_config(saved_path) or {}).to_dict()
+        except GroupmatchError:  # from another version: nothing is kept
+            return records
+        try:
+            timings = json.loads(summary_path.read_text())["timings"]
+        except (OSError, ValueError, KeyError, TypeError):
+            timings = {}
+        records.adopt(saved, timings)
+    return records
 
 
 @contextmanager
@@ -165,13 +164,6 @@ def native_log_to_file(path: Path):
         os.close(saved)
 
 
-@contextmanager
-def timed(timings: dict, stage: str):
-    start = time.perf_counter()
-    yield
-    timings[stage] = round(timings.get(stage, 0.0) + time.perf_counter() - start, 3)
-
-
 def _sync_image_list(out_dir: Path, image_dir: Path, names: list[str]) -> None:
     """When the set of images changed since the last run, drop what depends on all of them."""
     state_path = out_dir / "state.json"
@@ -185,9 +177,7 @@ def _sync_image_list(out_dir: Path, image_dir: Path, names: list[str]) -> None:
         )
     new_state = {"images": names, "image_dir": str(image_dir.resolve())}
     if state != new_state:
-        tmp = state_path.with_name("state.json.tmp")
-        tmp.write_text(json.dumps(new_state))
-        os.replace(tmp, state_path)
+        atomic_write(state_path, json.dumps(new_state))
 
 
 def make_pairwise_matcher(config: Config):
@@ -212,9 +202,7 @@ def make_pairwise_matcher(config: Config):
 
 def _write_summary(out_dir: Path, summary: dict) -> dict:
     summary["mean_reproj_error"] = finite_or_none(summary["mean_reproj_error"])
-    tmp = out_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, allow_nan=False))
-    os.replace(tmp, out_dir / "summary.json")
+    atomic_write(out_dir / "summary.json", json.dumps(summary, indent=2, allow_nan=False))
     return summary
 
 
@@ -369,6 +357,8 @@ def reconstruct(
     prepare_output(image_dir, out_dir, config, overwrite)
     with log_to_file(out_dir / "log.txt"), native_log_to_file(out_dir / "log.txt"):
         logger.debug("reconstruct %s -> %s: %s", image_dir, out_dir, config.to_dict())
+        records = StageRecords(out_dir)
+        records.plan(stage_settings(config.to_dict()))  # the stages whose settings changed go
         summary_path = out_dir / "summary.json"
         if summary_path.exists() and (out_dir / "sparse").is_dir():
             return json.loads(summary_path.read_text())
@@ -376,7 +366,9 @@ def reconstruct(
 
         e = config.executor
         with make_executor(e.type, e.address, e.num_cpus) as executor:
-            return _run_stages(image_dir, out_dir, config, names, known_camera, progress, executor)
+            return _run_stages(
+                image_dir, out_dir, config, names, known_camera, progress, executor, records
+            )
 
 
 def _run_stages(
@@ -387,7 +379,13 @@ def _run_stages(
     known_camera,
     progress: bool,
     executor,
+    records: StageRecords,
 ) -> dict:
+    settings = stage_settings(config.to_dict())
+
+    def stage(name: str):  # records the stage's settings, and its time in timings
+        return records.run(name, settings[name], timings)
+
     if executor.name == "ray" and config.device != "cpu":
         # Ray tasks ask for no GPU, and the matchers are sent to them as they are built
         logger.info("--executor ray: models run on the CPU")
@@ -395,7 +393,7 @@ def _run_stages(
     timings: dict[str, float] = {}
     counts: dict[str, int] = {}
 
-    with timed(timings, "features"):
+    with stage("features"):
         features_path, names, skipped = extract(
             image_dir,
             out_dir / "features.h5",
@@ -412,7 +410,7 @@ def _run_stages(
         )
     _sync_image_list(out_dir, image_dir, names)
 
-    with timed(timings, "overlap"):
+    with stage("overlap"):
         pairs = stage_overlap(features_path, out_dir, config, executor)
     matches_path = out_dir / "matches.h5"
     cache = FeatureCache(features_path)
@@ -421,13 +419,13 @@ def _run_stages(
         from . import connecting, groupwise
         from .schedule import make_schedule, schedule_stats
 
-        with timed(timings, "grouping"):
+        with stage("grouping"):
             groups = stage_grouping(out_dir, names, config)
         lightglue = make_pairwise_matcher(
             replace(config, matcher=replace(config.matcher, type="lightglue", weights=None))
         )
         cameras = cameras_by_name(image_dir, names, features_path, known_camera)
-        with timed(timings, "connecting"):
+        with stage("connecting"):
             connecting.run(
                 groups,
                 cache.__getitem__,
@@ -444,7 +442,7 @@ def _run_stages(
         schedule = make_schedule(
             [[index[n] for n in g] for g in groups], [(index[a], index[b]) for a, b in pairs]
         )
-        with timed(timings, "matching"):
+        with stage("matching"):
             groupwise.run(
                 schedule,
                 names,
@@ -464,7 +462,7 @@ def _run_stages(
         matched = intra + [(names[a], names[b]) for a, b in cross]
         counts = {"groups": len(groups), **schedule_stats(schedule)}
     else:
-        with timed(timings, "matching"):
+        with stage("matching"):
             match_pairs(
                 make_pairwise_matcher(config),
                 features_path,
@@ -477,7 +475,7 @@ def _run_stages(
         matched = pairs
 
     database_path = out_dir / "database.db"
-    with timed(timings, "verification"):
+    with stage("verification"):
         if not database_path.exists():
             stats = build_database(
                 image_dir,
@@ -492,7 +490,7 @@ def _run_stages(
             )
             logger.info("verified %d of %d pairs", stats["verified"], stats["pairs"])
 
-    with timed(timings, "mapping"):
+    with stage("mapping"):
         models = reconstruct_models(
             database_path,
             image_dir,
@@ -532,3 +530,94 @@ def _run_stages(
             len(models) - 1,
         )
     return summary
+
+
+def extract_into(
+    image_dir: Path | str,
+    out_dir: Path | str,
+    config: Config | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> tuple[Path, list[str], list[tuple[str, str]]]:
+    """``groupmatch extract``: ``OUT/features.h5`` only, under the rule of a rerun: features
+    made with other settings (and the files of the stages after them) are replaced only with
+    ``overwrite``; an interrupted extraction goes on. Returns what ``features.extract`` does."""
+    out_dir, config = Path(out_dir), config or Config()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise GroupmatchError(f"output {out_dir} is a file: choose a folder")
+    names = list_images(image_dir)
+    records = open_records(out_dir)
+    settings = stage_settings(config.to_dict())["features"]
+    records.claim("features", settings, overwrite)
+    with records.run("features", settings):
+        return extract(
+            image_dir,
+            out_dir / "features.h5",
+            vars(config.features),
+            names,
+            device=config.device,
+            progress=progress,
+        )
+
+
+def overlap_into(
+    out_dir: Path | str,
+    pairs: dict | None = None,
+    overwrite: bool = False,
+) -> list[tuple[str, str]]:
+    """``groupmatch overlap``: the overlap stage on ``OUT/features.h5``, with the settings OUT
+    recorded for it (the defaults if none) changed by ``pairs`` (e.g. ``{"min_overlap": 0.2}``).
+    An estimate made with other settings (and the files of the stages after it) is replaced only
+    with ``overwrite``. Returns the pairs to match."""
+    out_dir = Path(out_dir)
+    records = open_records(out_dir)
+    recorded = records.settings("overlap") or {}
+    base = {"pairs": recorded.get("pairs", {}), "seed": recorded.get("seed", Config.seed)}
+    config = load_config(None, {**base, "pairs": {**base["pairs"], **(pairs or {})}})
+    features = out_dir / "features.h5"
+    if not features.is_file():
+        raise GroupmatchError(
+            f"{features} does not exist: run 'groupmatch extract IMAGES {out_dir}'"
+        )
+    settings = stage_settings(config.to_dict())["overlap"]
+    records.claim("overlap", settings, overwrite)
+    with records.run("overlap", settings):
+        return stage_overlap(features, out_dir, config)
+
+
+@contextmanager
+def grouping_records(
+    output: Path | str,
+    overlap_path: Path | str,
+    names_path: Path | str | None,
+    symmetrize: str,
+    params: dict,
+    overwrite: bool = False,
+):
+    """Around ``groupmatch group``: when ``output`` is a run's ``OUT/groups.json``, groups made
+    with other settings or from other files (and the later stages' files) are replaced only with
+    ``overwrite``, and the new ones are recorded; elsewhere it does nothing."""
+    output = Path(output)
+    out_dir = output.parent
+    is_run = (out_dir / "stages.json").exists() or (out_dir / "config.yaml").exists()
+    if output.name != "groups.json" or not is_run:
+        yield
+        return
+
+    def source(path):
+        if path is None:
+            return None
+        path = Path(path).resolve()
+        inside = out_dir.resolve() in path.parents
+        return path.relative_to(out_dir.resolve()).as_posix() if inside else str(path)
+
+    from .stages import grouping_settings
+
+    settings = grouping_settings(
+        params,
+        {"overlap": source(overlap_path), "names": source(names_path), "symmetrize": symmetrize},
+    )
+    records = open_records(out_dir)
+    records.claim("grouping", settings, overwrite)
+    with records.run("grouping", settings):
+        yield

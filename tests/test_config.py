@@ -89,3 +89,28 @@ def test_shipped_presets_load():
 def test_out_of_range_values(overrides, message):
     with pytest.raises(GroupmatchError, match=message.replace("[", r"\[").replace("]", r"\]")):
         load_config(None, overrides)
+
+
+def _leaves(data: dict, prefix: str = "") -> set[str]:
+    out = set()
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out |= _leaves(value, f"{prefix}{key}.")
+        else:
+            out.add(f"{prefix}{key}")
+    return out
+
+
+def test_every_setting_belongs_to_a_stage_or_changes_no_output():
+    # a key no stage records would let a rerun keep files made with another value of it
+    from groupmatch.pipeline import OUTPUT_FILES
+    from groupmatch.stages import RESUMABLE_KEYS, STAGE_FILES, stage_settings
+
+    config = Config().to_dict()  # CoMatcher: every stage takes part
+    recorded = set()
+    for settings in stage_settings(config).values():
+        recorded |= _leaves(settings)
+    assert _leaves(config) - recorded == RESUMABLE_KEYS
+    # --overwrite removes every stage's files
+    assert {name for files in STAGE_FILES.values() for name in files} <= set(OUTPUT_FILES)
+    assert "stages.json" in OUTPUT_FILES

@@ -38,10 +38,13 @@ def test_synthetic_scene(synth_scene, tmp_path, method):
     stamp = (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns
     cli(*args, "--max-keypoints", 1024)
     assert (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns == stamp
-    # other settings need --overwrite
-    result = CliRunner().invoke(main, [str(a) for a in args] + ["--max-keypoints", "512"])
-    assert result.exit_code == 2
-    assert "features.max_keypoints differ" in result.output
+    # another mapper: only mapping is redone
+    features_stamp = (out / "features.h5").stat().st_mtime_ns
+    cli(*args, "--max-keypoints", 1024, "--mapper", "global")
+    log = (out / "log.txt").read_text()
+    assert "settings changed (mapping.mapper): redoing mapping\n" in log
+    assert (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns != stamp
+    assert (out / "features.h5").stat().st_mtime_ns == features_stamp
 
 
 def test_global_mapper(synth_scene, tmp_path):

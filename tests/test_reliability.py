@@ -87,8 +87,168 @@ def test_overwrite_removes_only_groupmatch_files(tmp_path, synth_scene):
     (out / "my notes.txt").write_text("mine")
     (out / "mine").mkdir()
     other = _config(seed=1)
-    with pytest.raises(GroupmatchError, match="seed differ"):
-        groupmatch.reconstruct(images, out, other, progress=False)
+    groupmatch.reconstruct(images, out, other, progress=False)  # redoes what the seed changes
+    assert (out / "my notes.txt").read_text() == "mine" and (out / "mine").is_dir()
     groupmatch.reconstruct(images, out, other, overwrite=True, progress=False)
     assert (out / "my notes.txt").read_text() == "mine" and (out / "mine").is_dir()
     assert json.loads((out / "summary.json").read_text())["registered"] == 3
+
+
+# Resume per stage: a rerun with other settings redoes only the stages that depend on them.
+
+
+@pytest.fixture(scope="module")
+def eight_images(tmp_path_factory):
+    # with DISK 256 its groups are of 3, 2 and 1 images (some connecting to do)
+    scene = groupmatch.synthesize(
+        tmp_path_factory.mktemp("stages") / "scene", num_images=8, seed=1, size=(320, 240)
+    )
+    return scene / "images"
+
+
+KEPT = ("features.h5", "overlap.npy", "pairs.txt", "groups.json", "tracks.h5", "matches.h5")
+
+
+def _stamps(out):
+    """Bytes and mtime of the files that must stay untouched, and the database's content."""
+    import sqlite3
+
+    stamps = {
+        name: (hashlib.md5((out / name).read_bytes()).hexdigest(), (out / name).stat().st_mtime_ns)
+        for name in KEPT
+        if (out / name).exists()
+    }
+    with sqlite3.connect(out / "database.db") as db:
+        stamps["database.db"] = "\n".join(db.iterdump())
+    return stamps
+
+
+def _log(out):
+    return (out / "log.txt").read_text()
+
+
+def _timings(out):
+    return json.loads((out / "summary.json").read_text())["timings"]
+
+
+@pytest.mark.parametrize("method", ["sift+nn", "disk+comatcher"])
+def test_changing_the_mapper_redoes_only_mapping(eight_images, tmp_path, one_thread, method):
+    features, matcher = method.split("+")
+    settings = {"features": {"type": features, "max_keypoints": 256}, "matcher": {"type": matcher}}
+    out = tmp_path / "out"
+    groupmatch.reconstruct(
+        eight_images, out, groupmatch.load_config(None, settings), progress=False
+    )
+    before, times = _stamps(out), _timings(out)
+    assert ("groups.json" in before) == ("tracks.h5" in before) == (matcher == "comatcher")
+    other = groupmatch.load_config(None, {**settings, "mapping": {"mapper": "global"}})
+    summary = groupmatch.reconstruct(eight_images, out, other, progress=False)
+    assert "settings changed (mapping.mapper): redoing mapping\n" in _log(out)
+    assert _stamps(out) == before  # features, overlap, matches: same bytes, same mtime
+    assert summary["registered"] == 8
+    assert "global_mapper.cc" in (out / "log.txt").read_text()
+    # summary.json keeps the time of each stage from the run that computed it
+    again = _timings(out)
+    assert set(again) == set(times)
+    assert {k: v for k, v in again.items() if k != "mapping"} == {
+        k: v for k, v in times.items() if k != "mapping"
+    }
+    assert times["features"] > 0.05
+    if matcher == "comatcher":  # matches.h5 deleted, tracks.h5 kept: connecting is redone
+        (out / "matches.h5").unlink()
+        summary = groupmatch.reconstruct(eight_images, out, other, progress=False)
+        assert "matches.h5 is missing: redoing connecting, matching, verification, mapping" in (
+            _log(out)
+        )
+        assert summary["registered"] == 8
+        assert hashlib.md5((out / "matches.h5").read_bytes()).hexdigest() == before["matches.h5"][0]
+
+
+def test_changing_features_redoes_every_later_stage(eight_images, tmp_path):
+    out = tmp_path / "out"
+    groupmatch.reconstruct(eight_images, out, _config(), progress=False)
+    before = _stamps(out)
+    other = groupmatch.load_config(
+        None, {**FAST, "features": {"type": "sift", "max_keypoints": 300}}
+    )
+    groupmatch.reconstruct(eight_images, out, other, progress=False)
+    assert (
+        "settings changed (features.max_keypoints): redoing features, overlap, matching, "
+        "verification, mapping\n" in _log(out)
+    )
+    after = _stamps(out)
+    assert all(after[name] != before[name] for name in ("features.h5", "matches.h5"))
+    from groupmatch.io import read_features
+
+    assert len(read_features(out / "features.h5", "000.png")["keypoints"]) <= 300
+
+
+def test_an_older_out_without_stage_records_resumes(eight_images, tmp_path):
+    # an OUT written before stages.json: its config.yaml says what its files were made with
+    out = tmp_path / "out"
+    groupmatch.reconstruct(eight_images, out, _config(), progress=False)
+    (out / "stages.json").unlink()
+    before = _stamps(out)
+    groupmatch.reconstruct(eight_images, out, _config(), progress=False)
+    assert _stamps(out) == before
+    groupmatch.reconstruct(eight_images, out, _config(mapping={"mapper": "global"}), progress=False)
+    assert "settings changed (mapping.mapper): redoing mapping\n" in _log(out)
+    assert _stamps(out) == before
+
+
+def test_single_stage_commands_keep_out_consistent(eight_images, tmp_path):
+    from click.testing import CliRunner
+    from groupmatch_cli.main import main
+
+    def cli(*args):
+        result = CliRunner().invoke(main, [str(a) for a in args])
+        assert "Traceback" not in result.output
+        return result
+
+    out = tmp_path / "out"
+    flags = ["--features", "sift", "--matcher", "nn", "--max-keypoints", 512, "--quiet"]
+    assert cli("reconstruct", eight_images, out, *flags).exit_code == 0
+    before, pairs = _stamps(out), (out / "pairs.txt").read_text()
+    files = sorted(p.name for p in out.iterdir())
+    # other settings than the run's: refused, nothing touched
+    refused = [
+        ("overlap", out, "--min-overlap", 0.5),
+        ("extract", eight_images, out, "--features", "sift", "--max-keypoints", 256),
+        ("extract", eight_images, out),  # DISK, not the run's SIFT
+    ]
+    for args in refused:
+        result = cli(*args)
+        assert result.exit_code == 2, args
+        stage = "overlap" if args[0] == "overlap" else "features"
+        key = "pairs.min_overlap" if stage == "overlap" else "features."
+        line = result.output.strip().splitlines()[-1]
+        assert line.startswith(f"error: {out}: settings changed ({key}"), line
+        assert f"so its {stage} cannot be kept: pass --overwrite to redo {stage}" in line
+    assert _stamps(out) == before and sorted(p.name for p in out.iterdir()) == files
+    # the same settings: nothing to do, nothing touched
+    assert cli("overlap", out).exit_code == 0
+    assert (
+        cli("extract", eight_images, out, "--features", "sift", "--max-keypoints", 512).exit_code
+        == 0
+    )
+    assert _stamps(out) == before
+    # --overwrite redoes the stage and removes the files computed from it
+    result = cli("overlap", out, "--min-overlap", 0.5, "--overwrite")
+    assert result.exit_code == 0, result.output
+    for gone in ("matches.h5", "database.db", "sparse", "summary.json", "report.html"):
+        assert not (out / gone).exists(), gone
+    # a rerun with the run's settings redoes overlap and what follows: the files agree again
+    result = cli("reconstruct", eight_images, out, *flags[:-1])
+    assert result.exit_code == 0, result.output
+    assert "settings changed (pairs.min_overlap): redoing overlap, matching" in result.output
+    assert (out / "pairs.txt").read_text() == pairs
+    assert (out / "features.h5").stat().st_mtime_ns == before["features.h5"][1]
+    # a run's groups.json written by `group` with other settings needs --overwrite too
+    group = ["group", "--overlap", out / "overlap.npy", "--names", out / "images.txt"]
+    group += ["--symmetrize", "max", "-o", out / "groups.json"]
+    assert cli(*group).exit_code == 0  # no groups yet: written and recorded
+    result = cli(*group, "--theta-min", 0.2)
+    assert result.exit_code == 2
+    assert "settings changed (grouping.theta_min), so its grouping cannot be kept" in result.output
+    assert cli(*group, "--theta-min", 0.2, "--overwrite").exit_code == 0
+    assert not (out / "sparse").exists() and (out / "features.h5").exists()
