@@ -382,6 +382,8 @@ def _run_stages(
     records: StageRecords,
 ) -> dict:
     settings = stage_settings(config.to_dict())
+    timings: dict[str, float] = {}
+    counts: dict[str, int] = {}
 
     def stage(name: str):  # records the stage's settings, and its time in timings
         return records.run(name, settings[name], timings)
@@ -390,8 +392,6 @@ def _run_stages(
         # Ray tasks ask for no GPU, and the matchers are sent to them as they are built
         logger.info("--executor ray: models run on the CPU")
         config = replace(config, device="cpu")
-    timings: dict[str, float] = {}
-    counts: dict[str, int] = {}
 
     with stage("features"):
         features_path, names, skipped = extract(

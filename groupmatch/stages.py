@@ -186,6 +186,14 @@ class StageRecords:
                 continue
             reason = self.stale(stage, settings[stage])
             if reason:
+                # an earlier stage writing into a file that goes (connecting: matches.h5) too
+                going = {name for s in STAGES[i:] for name in STAGE_FILES[s]}
+                sharing = [
+                    j
+                    for j, earlier in enumerate(STAGES[:i])
+                    if settings[earlier] is not None and going & set(STAGE_FILES[earlier])
+                ]
+                i = min(sharing, default=i)
                 redo = [s for s in STAGES[i:] if settings[s] is not None]
                 logger.info("%s: redoing %s", reason, ", ".join(redo))
                 self.remove(STAGES[i:])

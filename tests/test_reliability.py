@@ -123,6 +123,10 @@ def _stamps(out):
     return stamps
 
 
+def _config_of(settings):
+    return groupmatch.load_config(None, settings)
+
+
 def _log(out):
     return (out / "log.txt").read_text()
 
@@ -159,6 +163,19 @@ def test_changing_the_mapper_redoes_only_mapping(eight_images, tmp_path, one_thr
         summary = groupmatch.reconstruct(eight_images, out, other, progress=False)
         assert "matches.h5 is missing: redoing connecting, matching, verification, mapping" in (
             _log(out)
+        )
+        assert summary["registered"] == 8
+        assert hashlib.md5((out / "matches.h5").read_bytes()).hexdigest() == before["matches.h5"][0]
+        # to LightGlue and back: matches.h5 held connecting's matches too, so both are redone
+        lightglue = {**settings, "matcher": {"type": "lightglue"}}
+        groupmatch.reconstruct(eight_images, out, _config_of(lightglue), progress=False)
+        assert "settings changed (matcher.type): redoing matching, verification, mapping\n" in (
+            _log(out)
+        )
+        summary = groupmatch.reconstruct(eight_images, out, other, progress=False)
+        assert (
+            "settings changed (matcher.type): redoing connecting, matching, verification, "
+            "mapping\n" in _log(out)
         )
         assert summary["registered"] == 8
         assert hashlib.md5((out / "matches.h5").read_bytes()).hexdigest() == before["matches.h5"][0]
