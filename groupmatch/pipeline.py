@@ -23,11 +23,11 @@ from .config import Config, load_config, read_saved_config, save_config
 from .errors import GroupmatchError
 from .features import extract
 from .images import first_image_size, list_images
-from .io import atomic_write, read_pairs, remove_outputs, write_pairs
+from .io import atomic_write, list_feature_names, read_pairs, remove_outputs, write_pairs
 from .mapping import MAPPERS, finite_or_none, model_stats
 from .mapping import reconstruct as reconstruct_models
 from .matching import FeatureCache, match_pairs
-from .stages import StageRecords, stage_settings
+from .stages import StageRecords, names_digest, stage_settings
 
 logger = logging.getLogger("groupmatch")
 
@@ -91,7 +91,11 @@ def open_records(out_dir: Path) -> StageRecords:
             timings = json.loads(summary_path.read_text())["timings"]
         except (OSError, ValueError, KeyError, TypeError):
             timings = {}
-        records.adopt(saved, timings)
+        try:
+            images = json.loads((out_dir / "state.json").read_text())["images"]
+        except (OSError, ValueError, KeyError, TypeError):
+            images = None
+        records.adopt(saved, timings, images)
     return records
 
 
@@ -358,7 +362,7 @@ def reconstruct(
     with log_to_file(out_dir / "log.txt"), native_log_to_file(out_dir / "log.txt"):
         logger.debug("reconstruct %s -> %s: %s", image_dir, out_dir, config.to_dict())
         records = StageRecords(out_dir)
-        records.plan(stage_settings(config.to_dict()))  # the stages whose settings changed go
+        records.plan(stage_settings(config.to_dict(), names))  # what changed is redone
         summary_path = out_dir / "summary.json"
         if summary_path.exists() and (out_dir / "sparse").is_dir():
             return json.loads(summary_path.read_text())
@@ -381,7 +385,7 @@ def _run_stages(
     executor,
     records: StageRecords,
 ) -> dict:
-    settings = stage_settings(config.to_dict())
+    settings = stage_settings(config.to_dict(), names)
     timings: dict[str, float] = {}
     counts: dict[str, int] = {}
 
@@ -549,6 +553,9 @@ def extract_into(
     records = open_records(out_dir)
     settings = stage_settings(config.to_dict())["features"]
     records.claim("features", settings, overwrite)
+    overlap = records.settings("overlap")
+    if overlap is not None:  # other images than the run's: its later stages could not be kept
+        records.claim("overlap", {**overlap, "images": names_digest(names)}, overwrite=False)
     with records.run("features", settings):
         return extract(
             image_dir,
@@ -579,7 +586,8 @@ def overlap_into(
         raise GroupmatchError(
             f"{features} does not exist: run 'groupmatch extract IMAGES {out_dir}'"
         )
-    settings = stage_settings(config.to_dict())["overlap"]
+    images = recorded.get("images") or names_digest(list_feature_names(features))
+    settings = {**stage_settings(config.to_dict())["overlap"], "images": images}
     records.claim("overlap", settings, overwrite)
     with records.run("overlap", settings):
         return stage_overlap(features, out_dir, config)

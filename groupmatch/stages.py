@@ -74,11 +74,20 @@ def grouping_settings(params: dict, source: dict) -> dict:
     }
 
 
-def stage_settings(config: dict) -> dict[str, dict | None]:
-    """The settings each stage depends on, from a configuration dict (``Config.to_dict()``);
-    None for a stage that is not part of such a run. Every other key is in ``RESUMABLE_KEYS``."""
+def names_digest(names: list[str]) -> str:
+    """SHA-1 of a list of image names, in order."""
+    return hashlib.sha1("\n".join(names).encode("utf-8")).hexdigest()
+
+
+def stage_settings(config: dict, images: list[str] | None = None) -> dict[str, dict | None]:
+    """The settings each stage depends on, from a configuration dict (``Config.to_dict()``) and
+    the names of the run's images (features are kept per image, so only the overlap stage and
+    those after it depend on the whole list); None for a stage that is not part of such a run.
+    Every other key is in ``RESUMABLE_KEYS``."""
     comatcher = config["matcher"]["type"] == "comatcher"
     overlap = _pick(config, "pairs", "seed")
+    if images is not None:
+        overlap["images"] = names_digest(images)
     if config["pairs"]["mode"] == "file" and config["pairs"]["file"]:
         overlap["pairs_file_sha1"] = file_digest(config["pairs"]["file"])
     grouping = grouping_settings(
@@ -142,10 +151,10 @@ class StageRecords:
             if not (required and name in DERIVED_FILES)
         ]
 
-    def adopt(self, config: dict, timings: dict | None = None) -> None:
+    def adopt(self, config: dict, timings: dict | None = None, images: list | None = None) -> None:
         """Records for an OUT written before stages.json existed, whose files all agree with
-        its ``config.yaml`` (runs with other settings were refused then)."""
-        for stage, settings in stage_settings(config).items():
+        its ``config.yaml`` (runs with other settings were refused then) and its images."""
+        for stage, settings in stage_settings(config, images).items():
             paths = self._paths(stage, required=True)
             files = [p.name for p in paths if p.exists()]
             if settings is not None and files:
@@ -162,6 +171,8 @@ class StageRecords:
         if record is None:
             return f"no record of the settings of {', '.join(present)}" if present else None
         changed = diff_configs(record["settings"], settings)
+        if changed == ["images"]:
+            return "the images changed"
         if changed:
             return f"settings changed ({', '.join(changed)})"
         # the files it wrote when it finished (connecting may write none: groups of one image)

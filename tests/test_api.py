@@ -45,6 +45,21 @@ def test_pairs_file_and_image_list(tmp_path, synth_scene):
     assert summary["total"] == 4 and summary["pairs"] == 3
     assert (tmp_path / "out" / "pairs.txt").read_text() == (tmp_path / "pairs.txt").read_text()
     assert "reconstruct" in (tmp_path / "out" / "log.txt").read_text()
+    # another pairs file, then another image list: the stages that depend on them are redone
+    (tmp_path / "pairs.txt").write_text("000.png 001.png\n001.png 002.png\n")
+    summary = groupmatch.reconstruct(
+        synth_scene / "images", tmp_path / "out", config, progress=False
+    )
+    log = (tmp_path / "out" / "log.txt").read_text()
+    assert "settings changed (pairs_file_sha1): redoing overlap, matching, verification" in log
+    assert summary["pairs"] == 2
+    (tmp_path / "list.txt").write_text("\n".join(names[:3]) + "\n")
+    summary = groupmatch.reconstruct(
+        synth_scene / "images", tmp_path / "out", config, progress=False
+    )
+    log = (tmp_path / "out" / "log.txt").read_text()
+    assert "the images changed: redoing overlap, matching, verification, mapping" in log
+    assert summary["total"] == 3 and summary["pairs"] == 2
 
 
 def test_pairs_file_with_unknown_image(tmp_path, synth_scene):

@@ -241,6 +241,13 @@ def test_single_stage_commands_keep_out_consistent(eight_images, tmp_path):
         line = result.output.strip().splitlines()[-1]
         assert line.startswith(f"error: {out}: settings changed ({key}"), line
         assert f"so its {stage} cannot be kept: pass --overwrite to redo {stage}" in line
+    fewer = tmp_path / "fewer"  # other images than the run's
+    fewer.mkdir()
+    for image in sorted(eight_images.iterdir())[:-1]:
+        shutil.copy(image, fewer)
+    result = cli("extract", fewer, out, "--features", "sift", "--max-keypoints", 512)
+    assert result.exit_code == 2
+    assert f"error: {out}: the images changed, so its overlap cannot be kept" in result.output
     assert _stamps(out) == before and sorted(p.name for p in out.iterdir()) == files
     # the same settings: nothing to do, nothing touched
     assert cli("overlap", out).exit_code == 0
