@@ -74,7 +74,8 @@ def _claim_folder(out_dir: Path, files: list[str]) -> None:
     found = sorted(p.relative_to(out_dir).as_posix() for p in out_dir.rglob("*"))
     own = _own_files(out_dir) or set()
     own_dirs = {parent.as_posix() for f in own for parent in Path(f).parents} - {"."}
-    foreign = [f for f in found if f not in own and f not in own_dirs and f != MANIFEST]
+    ours = own | own_dirs | {MANIFEST, f"{MANIFEST}.tmp"}
+    foreign = [f for f in found if f not in ours]
     if foreign:
         files = [f for f in foreign if not (out_dir / f).is_dir()]
         what = f"{len(files)} file(s)" if files else f"{len(foreign)} folder(s)"
