@@ -24,6 +24,7 @@ import numpy as np
 from groupmatch.colmap_db import build_database, parse_camera
 from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate
+from groupmatch.io import list_pairs_in_matches, names_to_pair
 from groupmatch.mapping import reconstruct
 
 MEANS = ("num_points3D", "mean_track_length", "auc5", "auc10")
@@ -43,12 +44,24 @@ def filtered_matches(src: Path, dst: Path, threshold: float) -> None:
         fin.visititems(copy)
 
 
+def matched_pairs(run: Path, names: list[str]) -> list[tuple[str, str]]:
+    """Every pair that ``run/matches.h5`` holds, in name order: pairs.txt's pairs, and for the
+    groupwise matcher the member pairs of its groups, which connecting matches as well."""
+    keys = list_pairs_in_matches(run / "matches.h5")
+    return [
+        (a, b)
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+        if names_to_pair(a, b) in keys or names_to_pair(b, a) in keys
+    ]
+
+
 def remap(run: Path, scene: Path, threshold: float, seed: int) -> tuple[dict, dict]:
     """Verification and mapping of the matches of ``run`` scoring at least ``threshold``, with
     ``seed``: (database statistics, metrics against the ground truth)."""
     config = load_config(run / "config.yaml")
     names = run.joinpath("images.txt").read_text().split()
-    pairs = [tuple(line.split()) for line in run.joinpath("pairs.txt").read_text().splitlines()]
+    pairs = matched_pairs(run, names)
     camera = parse_camera(config.camera.model, config.camera.params)
     images = scene / "images"
     with tempfile.TemporaryDirectory() as tmp:
@@ -86,7 +99,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", help="default: the run's seed")
     args = parser.parse_args()
     seeds = args.seeds or [load_config(args.run / "config.yaml").seed]
-    pairs = len(args.run.joinpath("pairs.txt").read_text().splitlines())
+    names = args.run.joinpath("images.txt").read_text().split()
+    pairs = len(matched_pairs(args.run, names))
     print(f"{args.run}: {pairs} pairs, seeds {seeds}; means over the seeds")
     print(
         "| min score | inlier matches | registered | 3D points | track length | AUC@5 | AUC@10 "

@@ -88,7 +88,8 @@ def simulate_features(path: Path, num_images: int, num_keypoints: int, seed: int
 def measure(features: Path, conf: dict) -> dict[str, float]:
     names = list_feature_names(features)
     start = time.perf_counter()
-    overlap = retrieval.estimate_overlap(features, names, conf)
+    candidates = retrieval.candidate_pairs(features, names, conf)
+    overlap = retrieval.estimate_overlap(features, names, conf, candidates=candidates)
     seconds = time.perf_counter() - start
     tracemalloc.start()
     retrieval.estimate_overlap(features, names, conf)
@@ -99,7 +100,9 @@ def measure(features: Path, conf: dict) -> dict[str, float]:
         "images": n,
         "seconds": seconds,
         "peak_mib": peak / 2**20,
-        "pairs_kept": len(retrieval.pairs_from_overlap(overlap, names, conf.get("min_overlap"))),
+        "pairs_kept": len(
+            retrieval.pairs_to_match(overlap, names, candidates, conf["min_overlap"])
+        ),
         "pairs_all": n * (n - 1) // 2,
     }
 

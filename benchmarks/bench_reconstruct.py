@@ -33,10 +33,17 @@ from groupmatch.synthetic import synthesize
 ROOT = Path(__file__).resolve().parents[1]
 DATASETS = ROOT.parent / "shared" / "datasets"
 REAL_SCENES = ("fountain-P11", "Herz-Jesus-P8", "templeRing")
-SYNTH_SCENES = {"synth-occluded": ("occluded", 30, 0), "synth-repetitive": ("repetitive", 30, 0)}
+# name -> (preset, images, seed, degrees between neighbouring views; None: 10)
+SYNTH_SCENES = {
+    "synth-occluded": ("occluded", 30, 0, None),
+    "synth-repetitive": ("repetitive", 30, 0, None),
+    # wide baselines: 24 views 25 degrees apart, on two rings
+    "synth-occluded-wide": ("occluded", 24, 11, 25.0),
+    "synth-repetitive-wide": ("repetitive", 24, 11, 25.0),
+}
 # Scenes for choosing settings (not run by default): other renders of the same presets.
-TUNE_SCENES = {"synth-occluded-seed1": ("occluded", 30, 1)}
-RENDERED_SCENES = {**SYNTH_SCENES, **TUNE_SCENES}  # name -> (preset, images, seed)
+TUNE_SCENES = {"synth-occluded-seed1": ("occluded", 30, 1, None)}
+RENDERED_SCENES = {**SYNTH_SCENES, **TUNE_SCENES}
 
 
 def known_camera(gt_dir: Path) -> tuple[str | None, str | None]:
@@ -56,10 +63,10 @@ def known_camera(gt_dir: Path) -> tuple[str | None, str | None]:
 
 def scene_dirs(name: str, work: Path) -> tuple[Path, Path]:
     if name in RENDERED_SCENES:
-        preset, n, seed = RENDERED_SCENES[name]
+        preset, n, seed, spacing = RENDERED_SCENES[name]
         out = work / name
         if not (out / "gt").is_dir():
-            synthesize(out, num_images=n, seed=seed, preset=preset)
+            synthesize(out, num_images=n, seed=seed, preset=preset, spacing=spacing)
         return out / "images", out / "gt"
     return DATASETS / name / "images", DATASETS / name / "gt"
 

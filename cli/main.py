@@ -62,6 +62,18 @@ FEATURES = click.Choice(["disk", "sift"])
 @click.option("--pairs", type=click.Choice(["retrieval", "exhaustive"]), help="Which pairs.")
 @click.option("--pairs-file", help="hloc pairs list (name0 name1 a line): match only these.")
 @click.option("--image-list", help="File of image names (one a line): use only these.")
+@click.option(
+    "--overlap",
+    "overlap_path",
+    type=click.Path(path_type=Path),
+    help="Your own co-visibility (.npy, N x N in [0,1], symmetric) instead of the estimate.",
+)
+@click.option(
+    "--names",
+    "names_path",
+    type=click.Path(path_type=Path),
+    help="With --overlap: its rows' image names, one a line [default: the images, sorted].",
+)
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), help="COLMAP or GLOMAP.")
 @click.option("--camera-model", help="COLMAP camera model of one known, shared camera.")
 @click.option("--camera-params", help='Its parameters in COLMAP\'s order, e.g. "f,cx,cy".')
@@ -91,6 +103,8 @@ def reconstruct(
     pairs,
     pairs_file,
     image_list,
+    overlap_path,
+    names_path,
     mapper,
     weights,
     camera_model,
@@ -105,6 +119,7 @@ def reconstruct(
 ):
     """Reconstruct the photos in IMAGES into OUT (resumes a stopped run)."""
     from groupmatch.config import load_config
+    from groupmatch.pipeline import matched_by
     from groupmatch.pipeline import reconstruct as run
 
     setup_logging(verbose=verbose, quiet=quiet)
@@ -115,6 +130,10 @@ def reconstruct(
         image_list = str(Path(image_list).resolve())
     if weights is not None:
         weights = str(Path(weights).resolve())
+    if names_path is not None and overlap_path is None:
+        raise GroupmatchError("--names lists the rows of --overlap: pass --overlap O.npy too")
+    overlap_path = None if overlap_path is None else str(overlap_path.resolve())
+    names_path = None if names_path is None else str(names_path.resolve())
     config = load_config(
         config_path,
         _overrides(
@@ -124,6 +143,8 @@ def reconstruct(
             matcher__type=matcher,
             pairs__mode=pairs,
             pairs__file=pairs_file,
+            pairs__overlap=overlap_path,
+            pairs__overlap_names=names_path,
             image_list=image_list,
             mapping__mapper=mapper,
             matcher__weights=weights,
@@ -139,7 +160,8 @@ def reconstruct(
     click.echo(
         f"registered {summary['registered']}/{summary['total']} images, "
         f"{summary['num_points3D']} points, track length {summary['mean_track_length']:.2f}, "
-        f"{summary['pairs']} pairs, {summary['num_models']} model(s) in {out / 'sparse'}"
+        f"{summary['pairs']} pairs ({matched_by(summary)}), "
+        f"{summary['num_models']} model(s) in {out / 'sparse'}"
     )
 
 
@@ -208,8 +230,15 @@ def evaluate(model, gt, as_json):
     "--textures", type=click.Path(path_type=Path), help="Folder of photos to texture with."
 )
 @click.option("--size", default="640x480", show_default=True, help="WIDTHxHEIGHT")
+@click.option(
+    "--spacing",
+    type=click.FloatRange(min=0, max=120, min_open=True),
+    default=None,
+    help="Degrees between neighbouring views; more than one turn goes on further rings "
+    "[default: 10, or 360/images if smaller].",
+)
 @friendly_errors
-def synth(out, num_images, seed, preset, textures, size):
+def synth(out, num_images, seed, preset, textures, size, spacing):
     """Render a synthetic scene with ground truth into OUT."""
     from groupmatch.synthetic import synthesize
 
@@ -224,6 +253,7 @@ def synth(out, num_images, seed, preset, textures, size):
         preset=preset,
         textures=textures,
         size=(width, height),
+        spacing=spacing,
     )
     click.echo(f"{num_images} images in {out / 'images'}, ground truth in {out / 'gt'}")
 
@@ -280,6 +310,12 @@ def overlap(out, min_overlap, top_k, overwrite):
     help="degree: the paper as printed; group: see the README.",
 )
 @click.option(
+    "--require-covisible/--any-covisible",
+    default=True,
+    show_default=True,
+    help="A candidate needs an edge to every member (Algorithm 1), or to one.",
+)
+@click.option(
     "--symmetrize",
     type=click.Choice(["error", "mean", "max"]),
     default="error",
@@ -302,6 +338,7 @@ def group(
     max_size,
     min_overlap,
     score_norm,
+    require_covisible,
     symmetrize,
     output,
 ):
@@ -318,6 +355,7 @@ def group(
         max_size=max_size,
         min_overlap=min_overlap,
         score_norm=score_norm,
+        require_covisible=require_covisible,
     )
     groups, _ = read_groups(path)
     click.echo(f"{summarize_groups(groups)}; written to {path}")

@@ -13,6 +13,7 @@ grouping:
   theta_max: 0.7
   max_size: 4
   score_norm: group
+  require_covisible: true  # every two members of a group share an overlap edge
 matcher:
   type: comatcher
   filter_threshold: 0.1

@@ -31,6 +31,8 @@ class PairsConfig:
     file: str | None = None  # mode file: hloc's "name0 name1" list of the pairs to match
     min_overlap: float = 0.1
     top_k: int = 20
+    overlap: str | None = None  # a user's co-visibility (.npy, N x N) instead of the estimate
+    overlap_names: str | None = None  # its rows' image names, one a line (default: images.txt)
 
 
 @dataclass
@@ -39,6 +41,7 @@ class GroupingConfig:
     theta_max: float = 0.7
     max_size: int = 4
     score_norm: str = "group"  # group | degree
+    require_covisible: bool = True  # every two members of a group co-visible (Algorithm 1)
 
 
 @dataclass

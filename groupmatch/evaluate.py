@@ -26,6 +26,23 @@ def load_model(path: Path | str, what: str) -> pycolmap.Reconstruction:
         ) from None
 
 
+def model_covisibility(model: pycolmap.Reconstruction | Path | str, names: list[str]) -> np.ndarray:
+    """(N, N) float32 D2-Net overlap of the images ``names`` in a COLMAP model: shared 3D points
+    over the smaller image's points (``tracks.track_covisibility``); 0 for an unregistered image.
+    The reference the overlap stage's estimate is calibrated against."""
+    from .tracks import track_covisibility
+
+    if not isinstance(model, pycolmap.Reconstruction):
+        model = load_model(model, "model")
+    by_name = {im.name: im for im in model.images.values()}
+    points = []
+    for name in names:
+        image = by_name.get(name)
+        ids = [p.point3D_id for p in image.points2D if p.has_point3D()] if image else []
+        points.append(np.asarray(ids, np.int64))
+    return track_covisibility(points)
+
+
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     """Angle of rotation matrices (..., 3, 3) in degrees."""
     cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2

@@ -19,7 +19,7 @@ Algorithm 1, with ``d(v)`` the degree of v in the whole graph::
     while an image is unassigned:
         start a group with the unassigned image of largest degree
         while the group has fewer than max_size members:
-            for every unassigned v with an edge to a member:
+            for every unassigned v with an edge to every member (require_covisible):
                 score(v) = sum(O[v, u] for members u with an edge to v) / norm(v)
             C = {v : theta_min < score(v) < theta_max}
             if C is empty: stop growing
@@ -29,6 +29,8 @@ Algorithm 1, with ``d(v)`` the degree of v in the whole graph::
 scores at most ``1 / d(v)`` and never passes ``theta_min = 0.3`` once ``d(v) >= 4``, so dense
 graphs give groups of one. ``score_norm="group"`` (default) divides by the number of members v
 has an edge to: the mean co-visibility between v and its neighbours in the group, in [0, 1].
+With ``require_covisible`` (default) every pair of members has an edge, as Algorithm 1 states;
+``require_covisible=False`` admits a candidate with an edge to one member only.
 
 Ties are broken deterministically: a seed is the unassigned image of largest degree, then largest
 strength (sum of its edge weights), then smallest index; a candidate is the one of highest score,
@@ -61,6 +63,10 @@ default_params = {
     # could only join a group through a stronger one under "group" norm anyway (theta_min 0.3).
     "min_overlap": 0.1,
     "score_norm": "group",
+    # Algorithm 1 asks the members of a group to be co-visible with each other: a candidate
+    # needs an edge to every member. False: an edge to one member is enough (the score still
+    # averages over the members it has an edge to).
+    "require_covisible": True,
 }
 SCORE_NORMS = ("degree", "group")
 SYMMETRIZE_MODES = ("error", "mean", "max")
@@ -142,6 +148,7 @@ def validate_params(
     max_size: int = default_params["max_size"],
     min_overlap: float = default_params["min_overlap"],
     score_norm: str = default_params["score_norm"],
+    require_covisible: bool = default_params["require_covisible"],
 ) -> None:
     """Raise GroupmatchError for grouping parameters that make no sense."""
     for key, value in (
@@ -161,6 +168,8 @@ def validate_params(
         raise GroupmatchError(
             f"score_norm must be one of {', '.join(SCORE_NORMS)}, got {score_norm!r}"
         )
+    if not isinstance(require_covisible, (bool, np.bool_)):
+        raise GroupmatchError(f"require_covisible must be true or false, got {require_covisible!r}")
 
 
 def build_graph(
@@ -187,13 +196,14 @@ def group_images_with_scores(
     max_size: int = default_params["max_size"],
     min_overlap: float = default_params["min_overlap"],
     score_norm: str = default_params["score_norm"],
+    require_covisible: bool = default_params["require_covisible"],
 ) -> tuple[list[list[int]], list[list[float]]]:
     """Algorithm 1 with its trace: the groups and, per member, its score when it was added.
 
     ``overlap`` (N, N) is read as ``max(O[i, j], O[j, i])``. Groups come in creation order,
     members in the order they were added; the seed of each group has score NaN.
     """
-    validate_params(theta_min, theta_max, max_size, min_overlap, score_norm)
+    validate_params(theta_min, theta_max, max_size, min_overlap, score_norm, require_covisible)
     if np.shape(overlap) == (0, 0):
         return [], []
     overlap = validate_overlap(overlap, symmetrize="max")
@@ -222,6 +232,8 @@ def group_images_with_scores(
             best, best_score = -1, -math.inf
             for v in sorted(frontier):
                 total, count = frontier[v]
+                if require_covisible and count < len(group):
+                    continue
                 score = total / (degree[v] if score_norm == "degree" else count)
                 if theta_min < score < theta_max and score > best_score:
                     best, best_score = v, score
@@ -243,10 +255,11 @@ def group_images(
     max_size: int = default_params["max_size"],
     min_overlap: float = default_params["min_overlap"],
     score_norm: str = default_params["score_norm"],
+    require_covisible: bool = default_params["require_covisible"],
 ) -> list[list[int]]:
     """Partition images 0..N-1 into groups by Algorithm 1 (see the module docstring)."""
     return group_images_with_scores(
-        overlap, theta_min, theta_max, max_size, min_overlap, score_norm
+        overlap, theta_min, theta_max, max_size, min_overlap, score_norm, require_covisible
     )[0]
 
 

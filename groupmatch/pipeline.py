@@ -12,6 +12,7 @@ import os
 import shutil
 import sys
 import time
+from collections import Counter
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -230,6 +231,8 @@ def stage_overlap(
         out_dir,
         {"min_overlap": config.pairs.min_overlap, "top_k": config.pairs.top_k, "seed": config.seed},
         executor=executor,
+        overlap_path=config.pairs.overlap,
+        names_path=config.pairs.overlap_names,
     )
     names = paths["images"].read_text(encoding="utf-8").splitlines()
     if config.pairs.mode == "exhaustive":
@@ -302,6 +305,24 @@ def stage_grouping(out_dir: Path, names: list[str], config: Config) -> list[list
     return groups
 
 
+def group_size_histogram(groups) -> dict[str, int]:
+    """{size: number of groups of that size}, sizes as strings (JSON keys), ascending."""
+    sizes = Counter(len(g) for g in groups)
+    return {str(k): sizes[k] for k in sorted(sizes)}
+
+
+def matched_by(summary: dict) -> str:
+    """Which matcher computed the pairs of a run, for its final line: e.g. '15 in 3 groups
+    (LightGlue), 40 in 10 CoMatcher passes, 0 pairwise'."""
+    if "passes" not in summary:
+        return "pairwise"
+    return (
+        f"{summary['intra_pairs']} inside {summary['groups']} groups, "
+        f"{summary['pass_pairs']} in {summary['passes']} CoMatcher passes, "
+        f"{summary['pairwise_pairs']} pairwise"
+    )
+
+
 def make_comatcher(config: Config):
     from .models.comatcher import load_comatcher
     from .models.weights import select_device, shipped_weight_path
@@ -333,6 +354,11 @@ def reconstruct(
         )
     if config.image_list:
         names = read_image_list(config.image_list, names)
+    if config.pairs.overlap:  # a user's overlap is checked before any stage runs
+        from .retrieval import given_overlap
+
+        names_path = config.pairs.overlap_names
+        given_overlap(Path(config.pairs.overlap), names_path and Path(names_path), names)
     if config.mapping.mapper not in MAPPERS:
         raise GroupmatchError(f"unknown mapper {config.mapping.mapper!r}: use {', '.join(MAPPERS)}")
     prepare_output(image_dir, out_dir, config, overwrite)
@@ -431,7 +457,12 @@ def _run_stages(
         intra = [(a, b) for g in groups for i, a in enumerate(g) for b in g[i + 1 :]]
         cross = [p for ps in schedule.passes for p in ps.pairs] + schedule.pairwise
         matched = intra + [(names[a], names[b]) for a, b in cross]
-        counts = {"groups": len(groups), **schedule_stats(schedule)}
+        counts = {
+            "groups": len(groups),
+            "group_sizes": group_size_histogram(groups),
+            **schedule_stats(schedule),
+            "intra_pairs": len(intra),
+        }
     else:
         with timed(timings, "matching"):
             match_pairs(

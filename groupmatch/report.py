@@ -45,7 +45,11 @@ SUMMARY_FIELDS = (
     ("num_models", "models"),
     ("pairs", "pairs matched"),
     ("groups", "image groups"),
-    ("passes", "matching passes"),
+    ("group_sizes", "group sizes (size: count)"),
+    ("intra_pairs", "pairs inside groups (LightGlue, connecting)"),
+    ("passes", "CoMatcher passes"),
+    ("pass_pairs", "pairs in CoMatcher passes"),
+    ("pairwise_pairs", "pairs between groups matched pairwise"),
 )
 
 
@@ -54,6 +58,8 @@ def _fmt(value) -> str:
         return "-"
     if isinstance(value, float):
         return f"{value:.3f}"
+    if isinstance(value, dict):
+        return ", ".join(f"{k}: {v}" for k, v in value.items())
     return str(value)
 
 
@@ -108,6 +114,23 @@ def _time_bars(timings: dict) -> str:
     ]
     total = f"<p>total {sum(timings.values()):.1f} s</p>"
     return '<div class="bars">' + "".join(rows) + "</div>" + total
+
+
+def _groups_list(path: Path) -> str:
+    """The image groups of Algorithm 1, one line each (groups of one together)."""
+    if not path.is_file():
+        return ""
+    from .grouping import read_groups
+
+    groups, _ = read_groups(path)
+    multi = [g for g in groups if len(g) > 1]
+    single = [g[0] for g in groups if len(g) == 1]
+    lines = [
+        f"<li>group {k}: {html.escape(', '.join(g))}</li>" for k, g in enumerate(multi, start=1)
+    ]
+    if single:
+        lines.append(f"<li>alone: {html.escape(', '.join(single))}</li>")
+    return f'<h2>Image groups</h2><ul class="groups">{"".join(lines)}</ul>'
 
 
 def _pictures(out_dir: Path, image_dir: Path | None, max_pairs: int):
@@ -212,6 +235,7 @@ def write_report(
         ),
         "<h2>Stage times</h2>",
         _time_bars(summary.get("timings", {})),
+        _groups_list(out_dir / "groups.json"),
         *sections,
         "<h2>Configuration</h2>",
         f"<pre>{html.escape(config)}</pre>",

@@ -1,29 +1,27 @@
-"""The overlap stage: an N x N co-visibility estimate from the local features already extracted.
+"""The overlap stage: which pairs to match, and an N x N co-visibility estimate for grouping.
 
 1. a VLAD global descriptor per image, on a codebook learned (seeded k-means) on the collection;
-2. a shortlist: the ``top_k`` most similar images of each image (all pairs for small collections);
-3. a cheap geometric check of each shortlisted pair: mutual nearest neighbours (with a ratio
-   test) among the ``num_check_features`` strongest features, then MAGSAC++ on the fundamental
-   matrix (OpenCV's USAC on a generator seeded with ``seed``), and the relative rotation of the
-   two views from it (with COLMAP's prior focal length);
-4. ``O[i, j]``, an estimate of the fraction of image i that is visible in image j: the share of
-   image i's features that lie in grid cells holding an inlier, damped by a confidence that grows
-   with the number of inliers;
-5. propagation: a pair linked through verified pairs gets at least the overlap of the first pair
-   times a step per further pair, ``O ** propagation_exponent`` (a max-product closure over
-   paths of up to ``propagation_hops`` + 1 pairs; 0 hops turns it off), if the rotations
-   composed along the path turn by at least ``propagation_min_angle``. Views more than ~50
-   degrees apart still share walls and floor that local features cannot verify: the truth
-   counts them, and the flattened decay keeps them above ``min_overlap``. Views that turn less
-   would have been verified if they overlapped (as along a facade or a video): propagation
-   leaves them out, so it reaches no further than the check does there.
+2. the candidate pairs: all of them up to ``exhaustive_below`` images, else each image with its
+   ``top_k`` most similar images;
+3. a cheap geometric check of each candidate: mutual nearest neighbours (with a ratio test)
+   among the ``num_check_features`` strongest features, then MAGSAC++ on the fundamental matrix
+   (OpenCV's USAC on a generator seeded with ``seed``);
+4. tracks: the inliers of every pair with at least ``min_inliers`` of them, joined across the
+   collection by union-find (``tracks.build_tracks``, as connecting joins a group's matches);
+5. ``O[i, j] = |T_i & T_j| / min(|T_i|, |T_j|)`` with T_i the tracks seen in image i
+   (``tracks.track_covisibility``): the overlap of MegaDepth / D2-Net, computed from a sparse
+   reconstruction the same way, on whose scale CoMatcher's grouping thresholds are set. A
+   track reaches through third views, as a reconstruction's points do; with
+   ``third_views=False`` only the checked and verified pairs get a value.
 
-``O`` is asymmetric (as the truth it approximates), its diagonal is 1 and pairs neither checked
-nor reached by propagation are 0; the estimate is deterministic for a given ``seed``. Time and
+The pairs to match (``pairs.txt``) are every candidate, whatever its check said (the check is
+for grouping; a pair it misses may still be matched and verified by the matcher), plus the
+pairs outside the shortlist that share tracks (``O >= min_overlap``).
+
+``O`` is symmetric, its diagonal is 1, and it is deterministic for a given ``seed``. Time and
 memory grow linearly in N for a fixed ``top_k``: the codebook is learned on a fixed-size sample,
-the similarities are computed in row blocks, only the shortlist is checked and propagation ends
-below ``propagation_floor`` and at narrow paths; the only N x N arrays are the float32 overlap,
-the (float32) turn of its best paths, a mask of the verified pairs and one similarity block.
+the similarities are computed in row blocks, only the candidates are checked; the only N x N
+arrays are the float32 overlap and the shared-track counts.
 """
 
 from __future__ import annotations
@@ -39,26 +37,21 @@ from scipy.sparse import csr_matrix
 
 from .executor import LocalExecutor, identity
 from .io import list_feature_names, read_features, write_pairs
+from .tracks import build_tracks, track_covisibility
 
 default_conf = {
     "num_clusters": 32,  # VLAD codebook size
     "kmeans_samples": 30_000,  # descriptors sampled from the collection to learn the codebook
     "kmeans_iters": 15,
-    "top_k": 20,  # neighbours of each image that are checked
-    "exhaustive_below": 30,  # at most this many images: check all pairs
-    "num_check_features": 1024,  # strongest features of each image used by the check
-    "ratio_test": 0.8,  # on descriptor distances of the mutual nearest neighbours
+    "top_k": 20,  # neighbours of each image that are matched
+    "exhaustive_below": 30,  # at most this many images: match all pairs
+    "num_check_features": 2048,  # strongest features of each image used by the check
+    "ratio_test": 0.9,  # on descriptor distances of the mutual nearest neighbours
     "ransac_threshold": 0.002,  # epipolar distance, as a fraction of the larger image side
     "ransac_iters": 2000,
-    "min_inliers": 10,  # at most: no overlap (unrelated views reach up to 9 inliers)
-    "full_inliers": 30,  # at this many inliers the estimate is fully trusted
-    "grid": 8,  # cells along the larger image side for the coverage
-    "propagation_hops": 16,  # extend overlaps along paths of verified pairs this many times
-    "propagation_gain": 1.0,  # step of a path through a pair of overlap o: min(1, gain * o) ** exp
-    "propagation_exponent": 0.5,
-    "propagation_floor": 0.01,  # propagated values below are dropped
-    "propagation_min_angle": 30.0,  # degrees; pairs closer than this are only verified directly
-    "min_overlap": 0.1,  # pairs_from_overlap keeps pairs above this (in either direction)
+    "min_inliers": 10,  # fewer: the pair adds no tracks (unrelated views reach up to 9)
+    "third_views": True,  # count tracks shared through third views, as a reconstruction does
+    "min_overlap": 0.1,  # pairs beyond the candidates are matched from this overlap up
     "block_size": 1024,  # rows of the similarity matrix computed at once
     "check_batch": 16,  # images whose check similarities to one image are computed at once
     "seed": 0,
@@ -229,26 +222,6 @@ def mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 1.0) -> np.nd
     return _mutual_from_sim(desc0 @ desc1.T, ratio)
 
 
-def _cell_ids(kpts: np.ndarray, size: np.ndarray, grid: int) -> tuple[np.ndarray, int]:
-    """Grid cell of each keypoint (square cells, ``grid`` along the larger side)."""
-    w, h = (float(s) for s in size)
-    cell = max(w, h) / grid
-    nx, ny = max(1, int(np.ceil(w / cell))), max(1, int(np.ceil(h / cell)))
-    cx = np.clip((kpts[:, 0] / cell).astype(np.int64), 0, nx - 1)
-    cy = np.clip((kpts[:, 1] / cell).astype(np.int64), 0, ny - 1)
-    return cy * nx + cx, nx * ny
-
-
-def coverage(kpts: np.ndarray, inliers: np.ndarray, size: np.ndarray, grid: int) -> float:
-    """Share of the keypoints (n, 2) lying in a grid cell that holds an inlier (index array)."""
-    if len(kpts) == 0 or len(inliers) == 0:
-        return 0.0
-    cells, num_cells = _cell_ids(kpts, size, grid)
-    covered = np.zeros(num_cells, bool)
-    covered[cells[inliers]] = True
-    return float(covered[cells].mean())
-
-
 def _usac_params(conf: dict, threshold: float) -> cv2.UsacParams:
     """MAGSAC++ on the fundamental matrix, on its own seeded generator (deterministic)."""
     params = cv2.UsacParams()
@@ -268,42 +241,11 @@ def _usac_params(conf: dict, threshold: float) -> cv2.UsacParams:
     return params
 
 
-def _guess_calibration(size: np.ndarray) -> np.ndarray:
-    """(3, 3) pinhole calibration with COLMAP's prior focal length (1.2 x the larger side)."""
-    w, h = (float(s) for s in size)
-    f = 1.2 * max(w, h)
-    return np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
-
-
-def relative_rotation(fmat: np.ndarray, pts0: np.ndarray, pts1: np.ndarray, sizes) -> np.ndarray:
-    """(3, 3) rotation from view 0 to view 1, from their fundamental matrix and inliers (M, 2)
-    with guessed calibrations: coarse, but enough to tell narrow from wide. The identity where
-    it fails or turns by more than 90 degrees (local features do not match views that far
-    apart: such a pose is an ambiguous decomposition)."""
-    k0, k1 = (_guess_calibration(s) for s in sizes)
-    emat = k1.T @ fmat @ k0
-    n0 = (pts0 - k0[:2, 2]) / k0[0, 0]
-    n1 = (pts1 - k1[:2, 2]) / k1[0, 0]
-    try:
-        _, rot, _, _ = cv2.recoverPose(emat, n0, n1)
-    except cv2.error:
-        return np.eye(3)
-    return rot if turn_angle(rot) <= 90 else np.eye(3)
-
-
-def turn_angle(rot: np.ndarray) -> np.ndarray:
-    """Rotation angles (degrees) of rotation matrices (..., 3, 3)."""
-    cos = (np.trace(rot, axis1=-2, axis2=-1) - 1) / 2
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-
-
-def verify(
-    matches: np.ndarray, feats0: dict, feats1: dict, conf: dict
-) -> tuple[int, float, float, np.ndarray]:
-    """Fundamental-matrix check of tentative matches (M, 2) -> (inliers, coverage 0, coverage 1,
-    (3, 3) rotation from view 0 to view 1; see :func:`relative_rotation`)."""
+def verify(matches: np.ndarray, feats0: dict, feats1: dict, conf: dict) -> np.ndarray:
+    """Fundamental-matrix check of tentative matches (M, 2) -> their inliers (K, 2)."""
+    none = np.zeros((0, 2), np.int64)
     if len(matches) < max(8, conf["min_inliers"]):
-        return 0, 0.0, 0.0, np.eye(3)
+        return none
     pts0 = feats0["keypoints"][matches[:, 0]].astype(np.float64)
     pts1 = feats1["keypoints"][matches[:, 1]].astype(np.float64)
     side = float(max(feats0["image_size"].max(), feats1["image_size"].max()))
@@ -314,20 +256,13 @@ def verify(
     except cv2.error:  # USAC asserts on some degenerate samples instead of returning nothing
         fmat, mask = None, None
     if mask is None or fmat is None or fmat.shape != (3, 3):
-        return 0, 0.0, 0.0, np.eye(3)
-    keep = mask.ravel().astype(bool)
-    inl = matches[keep]
-    grid = conf["grid"]
-    cov0 = coverage(feats0["keypoints"], inl[:, 0], feats0["image_size"], grid)
-    cov1 = coverage(feats1["keypoints"], inl[:, 1], feats1["image_size"], grid)
-    sizes = (feats0["image_size"], feats1["image_size"])
-    rot = relative_rotation(fmat, pts0[keep], pts1[keep], sizes) if len(inl) >= 8 else np.eye(3)
-    return len(inl), cov0, cov1, rot
+        return none
+    return matches[mask.ravel().astype(bool)]
 
 
-def check_pair(feats0: dict, feats1: dict, conf: dict) -> tuple[int, float, float, np.ndarray]:
-    """Geometric check of one pair -> (number of inliers, coverage in image 0, in image 1,
-    (3, 3) rotation from view 0 to view 1)."""
+def check_pair(feats0: dict, feats1: dict, conf: dict) -> np.ndarray:
+    """Geometric check of one pair -> its inlier matches (K, 2), indices into each image's
+    check features."""
     conf = _conf(conf)
     matches = mutual_nn(feats0["descriptors"], feats1["descriptors"], conf["ratio_test"])
     return verify(matches, feats0, feats1, conf)
@@ -347,7 +282,7 @@ def _check_batch(feats_and_conf: tuple[list[dict], dict], item: tuple[int, list[
 
 def check_pairs(
     feats: list[dict], pairs: list[tuple[int, int]], conf: dict, executor=None
-) -> list[tuple[int, float, float, np.ndarray]]:
+) -> list[np.ndarray]:
     """:func:`check_pair` of each pair (i, j), with the similarities of image i to up to
     ``check_batch`` images j in one product (small products are dominated by overhead); the
     batches run on ``executor`` (default: this process)."""
@@ -367,134 +302,54 @@ def check_pairs(
     return [results[p] for p in pairs]
 
 
-def overlap_from_check(num_inliers: int, cov: float, conf: dict) -> float:
-    """Co-visibility estimate in [0, 1] from the check of a pair: coverage times confidence."""
-    lo, hi = conf["min_inliers"], conf["full_inliers"]
-    confidence = np.clip((num_inliers - lo) / max(hi - lo, 1), 0.0, 1.0)
-    return float(cov * confidence)
-
-
-def candidate_pairs(descs: np.ndarray | None, n: int, conf: dict) -> list[tuple[int, int]]:
-    """The pairs to check: all of them for small collections, else the retrieval shortlist."""
+def candidate_pairs(features_path: Path, names: list[str], conf: dict) -> list[tuple[int, int]]:
+    """The pairs to check and match: all of them up to ``exhaustive_below`` images, else the
+    retrieval shortlist of the VLAD descriptors."""
+    conf = _conf(conf)
+    n = len(names)
     if n <= conf["exhaustive_below"] or conf["top_k"] >= n - 1:
         return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    descs = global_descriptors(features_path, names, conf)
     return shortlist(descs, conf["top_k"], conf["block_size"])
 
 
-def propagate(
-    src: np.ndarray,
-    dst: np.ndarray,
-    weight: np.ndarray,
-    n: int,
-    hops: int,
-    floor: float,
-    gain: float = 1.0,
-    exponent: float = 1.0,
-    rotation: np.ndarray | None = None,
-    min_angle: float = 0.0,
-) -> np.ndarray:
-    """Extend direct overlaps along paths of verified pairs -> (N, N) float32.
-
-    src, dst, weight (E,): directed edges ``O[src, dst] = weight`` (both directions given). A
-    path i -> j -> ... -> k gives ``O[i, k] >= O[i, j] * s(O[j, .]) * ... * s(O[., k])`` with
-    the step ``s(o) = min(1, gain * o) ** exponent``: the part of i seen in j is seen in k about
-    as much as j is. ``exponent`` < 1 flattens the decay: views of one room share walls and
-    floor well beyond the product of their neighbours' overlaps. Each entry gets the best path
-    of at most ``hops`` + 1 edges (a max-product closure, by rounds that extend only the
-    entries the last round improved); values below ``floor`` are dropped, which bounds the
-    entries (and the work) per image for a bounded number of verified neighbours.
-
-    rotation (E, 3, 3): the rotation from each edge's src view to its dst view. A propagated
-    entry whose best path turns by less than ``min_angle`` degrees in all (the rotations
-    composed along it) is dropped: views that close would have been verified directly if they
-    overlapped (local features fail at wide angles, not at narrow ones).
-    """
-    out = np.zeros((n, n), np.float32)
-    if len(src) == 0:
-        return out
-    if rotation is None:
-        rotation = np.broadcast_to(np.eye(3), (len(src), 3, 3))
-    out_angle = np.zeros((n, n), np.float32)
-    direct = np.zeros((n, n), bool)
-    direct[src, dst] = weight > 0
-    np.maximum.at(out, (src, dst), weight.astype(np.float32))
-    order = np.argsort(src, kind="stable")
-    d_dst, d_rot = dst[order], np.asarray(rotation, np.float64)[order]
-    d_step = np.minimum(gain * weight[order], 1.0) ** exponent
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=n))])
-    p_src, p_dst, p_w, p_rot = src, dst, weight, np.asarray(rotation, np.float64)
-    for _ in range(hops):
-        deg = indptr[p_dst + 1] - indptr[p_dst]
-        total = int(deg.sum())
-        if total == 0:
-            break
-        idx = (
-            np.repeat(indptr[p_dst], deg) + np.arange(total) - np.repeat(np.cumsum(deg) - deg, deg)
-        )
-        c_src, c_dst = np.repeat(p_src, deg), d_dst[idx]
-        c_w = np.repeat(p_w, deg) * d_step[idx]
-        keep = (c_src != c_dst) & (c_w >= floor) & (c_w > out[c_src, c_dst])
-        if not keep.any():
-            break
-        key = c_src[keep].astype(np.int64) * n + c_dst[keep]
-        c_w = c_w[keep]
-        # the best candidate of each improved entry, once each, seeds the next round
-        best = np.lexsort((-c_w, key))
-        first = np.concatenate([[True], key[best][1:] != key[best][:-1]])
-        pick = np.flatnonzero(keep)[best[first]]  # into the candidates of this round
-        key, p_w = key[best[first]], c_w[best[first]]
-        from_entry = np.repeat(np.arange(len(p_rot)), deg)[pick]
-        p_rot = d_rot[idx[pick]] @ p_rot[from_entry]
-        p_src, p_dst = key // n, key % n
-        out[p_src, p_dst] = p_w
-        out_angle[p_src, p_dst] = turn_angle(p_rot)
-    out[~direct & (out_angle < min_angle)] = 0
-    return out
+def check_tracks(
+    feats: list[dict], pairs: list[tuple[int, int]], conf: dict, executor=None
+) -> tuple[list[np.ndarray], list[tuple[int, int]]]:
+    """Tracks of the check features (per image (n_i,) int64, -1 for none) from the inliers of
+    the pairs that pass the check, and those pairs."""
+    conf = _conf(conf)
+    checks = check_pairs(feats, pairs, conf, executor)
+    verified = {p: m for p, m in zip(pairs, checks, strict=True) if len(m) >= conf["min_inliers"]}
+    track_ids = build_tracks([len(f["keypoints"]) for f in feats], verified)
+    return track_ids, sorted(verified)
 
 
 def estimate_overlap(
-    features_path: Path, names: list[str], conf: dict | None = None, executor=None
+    features_path: Path,
+    names: list[str],
+    conf: dict | None = None,
+    executor=None,
+    candidates: list[tuple[int, int]] | None = None,
 ) -> np.ndarray:
-    """(N, N) float32 in [0, 1]: O[i, j] estimates the fraction of image i visible in image j.
-
-    Asymmetric; the diagonal is 1. Checked pairs get the estimate of their geometric check;
-    with ``propagation_hops`` > 0, pairs linked through verified pairs get at least the
-    damped product along the best path (see :func:`propagate`); all others are 0. The
-    geometric checks run on ``executor`` (default: this process).
-    """
+    """(N, N) float32 in [0, 1]: the share of tracks two images have in common (see the module
+    docstring). Symmetric, diagonal 1. The geometric checks (of ``candidates``, default
+    :func:`candidate_pairs`) run on ``executor`` (default: this process)."""
     conf = _conf(conf)
     features_path = Path(features_path)
     n = len(names)
     if n < 2:
         return np.eye(n, dtype=np.float32)
-    exhaustive = n <= conf["exhaustive_below"] or conf["top_k"] >= n - 1
-    descs = None if exhaustive else global_descriptors(features_path, names, conf)
-    pairs = candidate_pairs(descs, n, conf)
+    if candidates is None:
+        candidates = candidate_pairs(features_path, names, conf)
     feats = [_check_features(features_path, name, conf["num_check_features"]) for name in names]
-    src, dst, weight, rotation = [], [], [], []
-    for (i, j), (num, cov_i, cov_j, rot) in zip(
-        pairs, check_pairs(feats, pairs, conf, executor), strict=True
-    ):
-        o_ij, o_ji = overlap_from_check(num, cov_i, conf), overlap_from_check(num, cov_j, conf)
-        if o_ij > 0 or o_ji > 0:
-            src += [i, j]
-            dst += [j, i]
-            weight += [o_ij, o_ji]
-            rotation += [rot, rot.T]
-    src, dst = np.asarray(src, np.int64), np.asarray(dst, np.int64)
-    overlap = propagate(
-        src,
-        dst,
-        np.asarray(weight, np.float64),
-        n,
-        conf["propagation_hops"],
-        conf["propagation_floor"],
-        conf["propagation_gain"],
-        conf["propagation_exponent"],
-        np.asarray(rotation, np.float64).reshape(-1, 3, 3),
-        conf["propagation_min_angle"],
-    )
-    np.fill_diagonal(overlap, 1.0)
+    track_ids, verified = check_tracks(feats, candidates, conf, executor)
+    overlap = track_covisibility(track_ids)
+    if not conf["third_views"]:
+        keep = np.eye(n, dtype=bool)
+        for i, j in verified:
+            keep[i, j] = keep[j, i] = True
+        overlap[~keep] = 0
     return overlap
 
 
@@ -506,6 +361,20 @@ def pairs_from_overlap(
         raise ValueError(f"overlap {overlap.shape} does not match {len(names)} names")
     sym = np.maximum(overlap, overlap.T)
     return [(names[i], names[j]) for i, j in np.argwhere(np.triu(sym >= min_overlap, k=1))]
+
+
+def pairs_to_match(
+    overlap: np.ndarray,
+    names: list[str],
+    candidates: list[tuple[int, int]],
+    min_overlap: float = default_conf["min_overlap"],
+) -> list[tuple[str, str]]:
+    """The candidate pairs (i, j), whatever their check said, and the pairs whose overlap
+    reaches ``min_overlap`` (shared tracks through third views), each once, in row order."""
+    index = {name: i for i, name in enumerate(names)}
+    keys = {(min(i, j), max(i, j)) for i, j in candidates if i != j}
+    keys |= {(index[a], index[b]) for a, b in pairs_from_overlap(overlap, names, min_overlap)}
+    return [(names[i], names[j]) for i, j in sorted(keys)]
 
 
 def exhaustive_pairs(names: list[str]) -> list[tuple[str, str]]:
@@ -545,19 +414,62 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def given_overlap(overlap_path: Path, names_path: Path | None, names: list[str]) -> np.ndarray:
+    """A user's co-visibility (``.npy``, validated as ``groupmatch group --overlap`` does) in
+    the row order ``names``. ``names_path`` lists its rows' image names, one a line (default:
+    the order ``names``, as OUT/images.txt lists them); it must name exactly these images."""
+    from .errors import GroupmatchError
+    from .grouping import load_overlap, read_names, validate_overlap
+
+    given = None if names_path is None else read_names(names_path)
+    overlap = validate_overlap(load_overlap(overlap_path), given, str(overlap_path))
+    if given is None:
+        if len(overlap) != len(names):
+            raise GroupmatchError(
+                f"{overlap_path}: a {len(overlap)}x{len(overlap)} overlap matrix for "
+                f"{len(names)} images: pass --names with its rows' image names"
+            )
+        given = names
+    missing, extra = sorted(set(names) - set(given)), sorted(set(given) - set(names))
+    if missing or extra:
+        what = (
+            f"lacks {missing[0]!r}" if missing else f"names {extra[0]!r}, not an image of the run"
+        )
+        raise GroupmatchError(
+            f"{names_path}: the overlap's image names do not match the run's images ({what}): "
+            "give one name per image, as OUT/images.txt lists them"
+        )
+    order = [given.index(n) for n in names] if given != names else list(range(len(names)))
+    out = overlap[np.ix_(order, order)].astype(np.float32)
+    np.fill_diagonal(out, 1.0)
+    return out
+
+
+def _file_stamp(path: Path | None) -> dict | None:
+    if path is None:
+        return None
+    stat = Path(path).stat()
+    return {"path": str(Path(path).resolve()), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+
+
 def run(
     features_path: Path,
     out_dir: Path,
     conf: dict | None = None,
     overwrite: bool = False,
     executor=None,
+    overlap_path: Path | None = None,
+    names_path: Path | None = None,
 ) -> dict[str, Path]:
     """Estimate the overlap of all images in ``features_path`` and write it to ``out_dir``.
 
     Writes ``overlap.npy`` (N, N) float32, ``images.txt`` (its row order), ``pairs.txt`` (the
-    pairs to match, hloc format) and ``overlap.json`` (what they were computed from: the
-    features file's size and mtime_ns, the image names, the conf). Skips the work when all four
-    exist and the stamp matches, unless ``overwrite``.
+    pairs to match, hloc format: :func:`pairs_to_match`) and ``overlap.json`` (what they were
+    computed from: the features file's size and mtime_ns, the image names, the conf). Skips the
+    work when all four exist and the stamp matches, unless ``overwrite``. With ``overlap_path``
+    the co-visibility is the user's (:func:`given_overlap`) instead of the estimate; the pairs to
+    match are then all pairs up to ``exhaustive_below`` images, else those with
+    ``O >= min_overlap``.
     """
     conf = _conf(conf)
     features_path, out_dir = Path(features_path), Path(out_dir)
@@ -570,16 +482,28 @@ def run(
     names = list_feature_names(features_path)
     if not names:
         raise ValueError(f"no features in {features_path}")
+    given = None
+    if overlap_path is not None:
+        given = given_overlap(Path(overlap_path), names_path and Path(names_path), names)
     stamp = _stamp(features_path, names, conf)
+    if given is not None:
+        stamp["given"] = {"overlap": _file_stamp(overlap_path), "names": _file_stamp(names_path)}
     if not overwrite and _outputs_current(paths, stamp):
         return paths
     out_dir.mkdir(parents=True, exist_ok=True)
     paths["stamp"].unlink(missing_ok=True)  # written last: a run cut short is redone
-    overlap = estimate_overlap(features_path, names, conf, executor)
+    if given is None:
+        candidates = candidate_pairs(features_path, names, conf)
+        overlap = estimate_overlap(features_path, names, conf, executor, candidates)
+    else:
+        n = len(names)
+        small = n <= conf["exhaustive_below"]
+        candidates = [(i, j) for i in range(n) for j in range(i + 1, n)] if small else []
+        overlap = given
     tmp = paths["overlap"].with_name("overlap.tmp.npy")
     np.save(tmp, overlap)
     os.replace(tmp, paths["overlap"])
     _write_text(paths["images"], "".join(f"{n}\n" for n in names))
-    write_pairs(paths["pairs"], pairs_from_overlap(overlap, names, conf["min_overlap"]))
+    write_pairs(paths["pairs"], pairs_to_match(overlap, names, candidates, conf["min_overlap"]))
     _write_text(paths["stamp"], json.dumps(stamp, indent=1))
     return paths

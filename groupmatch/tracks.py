@@ -27,6 +27,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from scipy.sparse import csr_matrix
 
 from .io import atomic_h5
 
@@ -220,6 +221,33 @@ def track_stats(track_ids: Sequence[np.ndarray]) -> dict:
         "mean_length": float(lengths.mean()) if len(lengths) else 0.0,
         "length_histogram": {int(k): int(v) for k, v in sorted(Counter(lengths.tolist()).items())},
     }
+
+
+def track_covisibility(track_ids: Sequence[np.ndarray]) -> np.ndarray:
+    """(N, N) float32 co-visibility of N images from the tracks (or 3D points) each observes.
+
+    ``O[i, j] = |P_i & P_j| / min(|P_i|, |P_j|)``, with P_i the set of ids >= 0 in
+    ``track_ids[i]`` (an image observing one id twice counts it once): MegaDepth's overlap
+    (D2-Net), which CoMatcher's grouping thresholds are read on. Symmetric, diagonal 1, 0 where
+    either image observes nothing. One sparse product: linear in the observations.
+    """
+    n = len(track_ids)
+    rows = np.concatenate([np.full(len(t), k, np.int64) for k, t in enumerate(track_ids)] + [[]])
+    ids = np.concatenate([np.asarray(t, np.int64).ravel() for t in track_ids] + [[]])
+    keep = ids >= 0
+    rows = rows[keep].astype(np.int64)
+    _, ids = np.unique(ids[keep].astype(np.int64), return_inverse=True)
+    incidence = csr_matrix(
+        (np.ones(len(ids), np.float32), (rows, ids.ravel())),
+        shape=(n, int(ids.max(initial=-1)) + 1),
+    )
+    incidence.sum_duplicates()
+    incidence.data[:] = 1.0
+    shared = (incidence @ incidence.T).toarray()
+    counts = np.diag(shared).copy()
+    out = shared / np.maximum(np.minimum.outer(counts, counts), 1.0)
+    np.fill_diagonal(out, 1.0)
+    return out.astype(np.float32)
 
 
 def group_key(index: int) -> str:

@@ -92,8 +92,21 @@ def test_group_command(tmp_path):
     import json
 
     groups = json.loads(out.read_text())["groups"]
-    # b has the largest degree (2); c joins with score 0.4 (a: edge 0.5 is joined first)
-    assert groups == [["b.jpg", "a.jpg", "c.jpg"], ["d.jpg"]]
+    # b has the largest degree (2) and takes a (0.5); c sees b (0.4) but not a (0.1 is no edge)
+    assert groups == [["b.jpg", "a.jpg"], ["c.jpg"], ["d.jpg"]]
+    result = run(
+        "group",
+        "--overlap",
+        tmp_path / "o.npy",
+        "--names",
+        tmp_path / "names.txt",
+        "-o",
+        out,
+        "--any-covisible",
+    )
+    assert result.exit_code == 0, result.output
+    # an edge to one member is enough: c joins with score 0.4
+    assert json.loads(out.read_text())["groups"] == [["b.jpg", "a.jpg", "c.jpg"], ["d.jpg"]]
 
 
 @pytest.mark.parametrize(
@@ -129,3 +142,49 @@ def test_sift_with_a_learned_matcher_is_refused_up_front(tmp_path, sample_founta
     assert result.exit_code == 2
     assert "--matcher comatcher needs DISK features" in _last_line(result)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "matrix, names, message",
+    [
+        (np.ones((3, 3)), None, "a 3x3 overlap matrix for 11 images: pass --names"),
+        (np.full((11, 11), 2.0), None, "overlap values must be in [0, 1]"),
+        (np.triu(np.ones((11, 11))), None, "the overlap matrix is not symmetric"),
+        (np.eye(11), [f"{k:04d}.jpg" for k in range(10)] + ["nope.jpg"], "lacks '0010.jpg'"),
+        (np.eye(11), [f"{k:04d}.jpg" for k in range(10)], "10 image names for a 11x11 overlap"),
+    ],
+    ids=["size", "range", "asymmetric", "other-image", "too-few-names"],
+)
+def test_reconstruct_overlap_errors_before_any_stage(
+    tmp_path, sample_fountain, matrix, names, message
+):
+    np.save(tmp_path / "o.npy", matrix)
+    args = [
+        "reconstruct",
+        sample_fountain / "images",
+        tmp_path / "out",
+        "--overlap",
+        tmp_path / "o.npy",
+    ]
+    if names is not None:
+        (tmp_path / "names.txt").write_text("\n".join(names) + "\n")
+        args += ["--names", tmp_path / "names.txt"]
+    result = run(*args)
+    assert result.exit_code == 2, result.output
+    assert _last_line(result).startswith("error: ") and message in _last_line(result)
+    assert not (tmp_path / "out").exists()  # checked before OUT is even made
+
+
+def test_reconstruct_names_without_overlap(tmp_path, sample_fountain):
+    (tmp_path / "names.txt").write_text("0000.png\n")
+    result = run(
+        "reconstruct",
+        sample_fountain / "images",
+        tmp_path / "out",
+        "--names",
+        tmp_path / "names.txt",
+    )
+    assert result.exit_code == 2
+    assert (
+        _last_line(result) == "error: --names lists the rows of --overlap: pass --overlap O.npy too"
+    )

@@ -2,10 +2,14 @@
 
 import json
 
+import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
 from groupmatch_cli.main import main
+from scipy.stats import spearmanr
+
+from groupmatch.evaluate import model_covisibility
 
 pytestmark = pytest.mark.slow
 
@@ -34,6 +38,8 @@ def test_synthetic_scene(synth_scene, tmp_path, method):
     assert summary["registered"] == metrics["registered"]
     assert set(summary["timings"]) >= {"features", "matching", "verification", "mapping"}
     assert summary["pairs"] > 0
+    if matcher == "comatcher":
+        assert_groupwise_ran(summary, out)
     # a rerun resumes: every stage is already done, the model is untouched
     stamp = (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns
     cli(*args, "--max-keypoints", 1024)
@@ -42,6 +48,55 @@ def test_synthetic_scene(synth_scene, tmp_path, method):
     result = CliRunner().invoke(main, [str(a) for a in args] + ["--max-keypoints", "512"])
     assert result.exit_code == 2
     assert "features.max_keypoints differ" in result.output
+
+
+def assert_groupwise_ran(summary: dict, out, min_grouped: float = 0.7, min_pass_share=0.3):
+    """Groups of two or more hold most images, and CoMatcher passes matched a good share of
+    the pairs: fails when the groupwise path silently falls back to pairwise matching."""
+    groups = json.loads((out / "groups.json").read_text())["groups"]
+    grouped = sum(len(g) for g in groups if len(g) > 1)
+    assert grouped >= min_grouped * summary["total"], groups
+    assert sum(summary["group_sizes"].values()) == summary["groups"] == len(groups)
+    assert summary["passes"] > 0
+    assert summary["pass_pairs"] >= min_pass_share * summary["pairs"], summary
+    assert (
+        summary["intra_pairs"] + summary["pass_pairs"] + summary["pairwise_pairs"]
+        == (summary["pairs"])
+    )
+
+
+def test_fountain_sample_runs_groupwise(sample_fountain, tmp_path):
+    """The demo's scene at 1024 keypoints: groups form on real photos and CoMatcher runs."""
+    out = tmp_path / "out"
+    camera = (sample_fountain / "camera.txt").read_text().strip()
+    result = cli(
+        "reconstruct",
+        sample_fountain / "images",
+        out,
+        "--quiet",
+        "--max-keypoints",
+        1024,
+        "--camera-model",
+        "PINHOLE",
+        "--camera-params",
+        camera,
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    assert_groupwise_ran(summary, out)
+    assert f"{summary['pass_pairs']} in {summary['passes']} CoMatcher passes" in result.output
+    metrics = evaluate(out / "sparse" / "0", sample_fountain / "gt")
+    assert metrics["registered"] == 11
+    assert metrics["rot_err_median_deg"] < 0.3
+    # the overlap estimate against the D2-Net overlap of the model it led to
+    names = (out / "images.txt").read_text().split()
+    estimate = np.load(out / "overlap.npy")
+    reference = model_covisibility(out / "sparse" / "0", names)
+    iu = np.triu_indices(len(names), 1)
+    rho = spearmanr(estimate[iu], reference[iu]).statistic
+    mae = np.abs(estimate[iu] - reference[iu]).mean()
+    print(f"overlap vs model: spearman {rho:.3f}, mae {mae:.3f}")
+    assert rho >= 0.9
+    assert mae <= 0.12
 
 
 def test_global_mapper(synth_scene, tmp_path):

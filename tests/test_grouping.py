@@ -81,9 +81,13 @@ def test_chain_group_norm_rejects_candidate_above_theta_max():
     # degree-2 nodes: 1 -> 1.3, 2 -> 1.2, 3 -> 0.9, so the seed is 1.
     # Candidates of {1}: 0 scores 0.5, 2 scores 0.8 >= theta_max (rejected) -> add 0.
     # Candidates of {1, 0}: 2 still 0.8 -> none, stop. Next seed: 2 (degree 2, strength 1.2).
-    # Candidates of {2}: 3 scores 0.4 -> add; then 4 scores 0.5 -> add. Group [2, 3, 4].
+    # Candidates of {2}: 3 scores 0.4 -> add; then 4 has an edge to 3 but not to 2: with
+    # require_covisible (default) it is no candidate, and stays alone; without, it scores 0.5.
     o = sym(5, {(0, 1): 0.5, (1, 2): 0.8, (2, 3): 0.4, (3, 4): 0.5})
     groups, scores = group_images_with_scores(o, score_norm="group")
+    assert groups == [[1, 0], [2, 3], [4]]
+    assert_scores(scores, [[math.nan, 0.5], [math.nan, 0.4], [math.nan]])
+    groups, scores = group_images_with_scores(o, score_norm="group", require_covisible=False)
     assert groups == [[1, 0], [2, 3, 4]]
     assert_scores(scores, [[math.nan, 0.5], [math.nan, 0.4, 0.5]])
 
@@ -92,8 +96,11 @@ def test_chain_degree_norm():
     # Same chain, scores divided by the degree. Seed 1. Candidates: 0 -> 0.5 / 1 = 0.5,
     # 2 -> 0.8 / 2 = 0.4: add 0. Then 2 -> 0.4: add 2. Then 3 -> 0.4 / 2 = 0.2: stop.
     # Next seed 3 (degree 2) over 4 (degree 1); 4 scores 0.5 / 1 = 0.5: add.
+    # With require_covisible (default) 2 is no candidate of {1, 0} (no edge to 0); seed 2 then
+    # stays alone (3 scores 0.4 / 2 = 0.2).
     o = sym(5, {(0, 1): 0.5, (1, 2): 0.8, (2, 3): 0.4, (3, 4): 0.5})
-    groups, scores = group_images_with_scores(o, score_norm="degree")
+    assert group_images(o, score_norm="degree") == [[1, 0], [2], [3, 4]]
+    groups, scores = group_images_with_scores(o, score_norm="degree", require_covisible=False)
     assert groups == [[1, 0, 2], [3, 4]]
     assert_scores(scores, [[math.nan, 0.5, 0.4], [math.nan, 0.5]])
 
@@ -129,8 +136,10 @@ def test_seed_ties_by_strength_then_index():
 def test_candidate_ties_by_index():
     # Star: 0 joined to 1, 2, 3 with 0.5. Seed 0 (degree 3); all candidates 0.5 -> 1 first.
     o = sym(4, {(0, 1): 0.5, (0, 2): 0.5, (0, 3): 0.5})
-    assert group_images(o, max_size=2) == [[0, 1], [2], [3]]
-    assert group_images(o, max_size=3) == [[0, 1, 2], [3]]
+    assert group_images(o, max_size=2, require_covisible=False) == [[0, 1], [2], [3]]
+    assert group_images(o, max_size=3, require_covisible=False) == [[0, 1, 2], [3]]
+    # the leaves see the centre only, not each other: no group of three with require_covisible
+    assert group_images(o, max_size=3) == [[0, 1], [2], [3]]
 
 
 def test_thresholds_are_strict():
@@ -147,8 +156,10 @@ def test_asymmetric_input_read_as_max():
     o[0, 1] = 0.5  # O[1, 0] = 0: read as 0.5
     o[2, 1] = 0.05
     o[1, 2] = 0.4
-    groups, scores = group_images_with_scores(o)
-    # Degrees 1, 2, 1; seed 1: candidates 0 -> 0.5, 2 -> 0.4: add 0, then 2.
+    groups, scores = group_images_with_scores(o, require_covisible=False)
+    # Degrees 1, 2, 1; seed 1: candidates 0 -> 0.5, 2 -> 0.4: add 0, then 2 (no edge to 0, so
+    # only without require_covisible).
+    assert group_images(o) == [[1, 0], [2]]
     assert groups == [[1, 0, 2]]
     assert_scores(scores, [[math.nan, 0.5, 0.4]])
 
@@ -168,7 +179,7 @@ def test_build_graph():
 # ---------------------------------------------------------------- properties
 
 
-def reference_grouping(o, theta_min, theta_max, max_size, min_overlap, norm):
+def reference_grouping(o, theta_min, theta_max, max_size, min_overlap, norm, require=True):
     """Algorithm 1 written the slow, literal way, recomputing everything at each step."""
     o = np.maximum(o, o.T).astype(np.float64)
     np.fill_diagonal(o, 0)
@@ -186,7 +197,7 @@ def reference_grouping(o, theta_min, theta_max, max_size, min_overlap, norm):
             cands = []
             for v in sorted(unassigned):
                 nb = [u for u in group if adj[v, u]]
-                if not nb:
+                if not nb or (require and len(nb) < len(group)):
                     continue
                 # Same summation order as members were added.
                 total = 0.0
@@ -210,8 +221,9 @@ def random_overlap(rng, n):
     return np.maximum(o, o.T)
 
 
+@pytest.mark.parametrize("require", [True, False], ids=["covisible", "any"])
 @pytest.mark.parametrize("norm", ["group", "degree"])
-def test_random_matrices_properties_and_reference(norm):
+def test_random_matrices_properties_and_reference(norm, require):
     rng = np.random.default_rng(1234)
     sizes = Counter()
     for _ in range(150):
@@ -222,7 +234,7 @@ def test_random_matrices_properties_and_reference(norm):
         max_size = int(rng.integers(1, 7))
         min_overlap = float(rng.choice([0.0, 0.1, 0.3]))
         groups, scores = group_images_with_scores(
-            o, theta_min, theta_max, max_size, min_overlap, norm
+            o, theta_min, theta_max, max_size, min_overlap, norm, require
         )
         # A partition of all images, no group too large.
         flat = [v for g in groups for v in g]
@@ -236,10 +248,14 @@ def test_random_matrices_properties_and_reference(norm):
             for k in range(1, len(g)):
                 nb = [u for u in g[:k] if o[g[k], u] > min_overlap]
                 assert nb, "a member must have an edge to an earlier member"
+                if require:
+                    assert len(nb) == k, "a member must have an edge to every earlier member"
                 norm_v = deg[g[k]] if norm == "degree" else len(nb)
                 assert s[k] == pytest.approx(sum(o[g[k], u] for u in nb) / norm_v, abs=1e-12)
                 assert theta_min < s[k] < theta_max
-        assert groups == reference_grouping(o, theta_min, theta_max, max_size, min_overlap, norm)
+        assert groups == reference_grouping(
+            o, theta_min, theta_max, max_size, min_overlap, norm, require
+        )
         sizes.update(len(g) for g in groups)
     assert max(sizes) > 1  # the random cases do exercise growing groups
 
@@ -367,7 +383,7 @@ def test_run_writes_groups_json(tmp_path):
     out = run(tmp_path / "o.npy", tmp_path / "images.txt", tmp_path / "groups.json")
     assert out == tmp_path / "groups.json"
     groups, params = read_groups(out)
-    assert groups == [["b.jpg", "a.jpg"], ["c.jpg", "d/e.jpg", "f.jpg"]]  # see the chain case
+    assert groups == [["b.jpg", "a.jpg"], ["c.jpg", "d/e.jpg"], ["f.jpg"]]  # see the chain case
     assert params == default_params
     assert not (tmp_path / "groups.json.tmp").exists()
     # Default names and explicit parameters, overwriting the file.

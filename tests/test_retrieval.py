@@ -6,7 +6,6 @@ import os
 import time
 from pathlib import Path
 
-import cv2
 import h5py
 import numpy as np
 import pytest
@@ -114,7 +113,7 @@ def test_vlad_is_normalised_and_separates_images():
     assert not retrieval.vlad(np.zeros((0, 8), np.float32), centres).any()
 
 
-def test_mutual_nn_and_coverage():
+def test_mutual_nn():
     d0 = _unit2d([0, 90, 180, 45])
     d1 = _unit2d([2, 92, 44])  # 0->0, 1->1, 3->2 mutual; 180 is nearest to 92 but not mutual
     np.testing.assert_array_equal(retrieval.mutual_nn(d0, d1), [[0, 0], [1, 1], [3, 2]])
@@ -122,12 +121,20 @@ def test_mutual_nn_and_coverage():
     # 22.5 is as near to 0 as to 45: mutual with 0, but ambiguous; 200 -> 180 is clear
     np.testing.assert_array_equal(retrieval.mutual_nn(d0, _unit2d([22.5, 200])), [[0, 0], [2, 1]])
     np.testing.assert_array_equal(retrieval.mutual_nn(d0, _unit2d([22.5, 200]), 0.9), [[2, 1]])
-    # a 4x4 grid over 400x400 px (cells of 100 px); keypoints in 3 cells, inliers in 2 of them
-    kpts = np.array([[10, 10], [20, 20], [150, 10], [390, 390], [395, 399]], np.float32)
-    size = np.array([400, 400])
-    assert retrieval.coverage(kpts, np.array([0, 3]), size, 4) == pytest.approx(4 / 5)
-    assert retrieval.coverage(kpts, np.array([2]), size, 4) == pytest.approx(1 / 5)
-    assert retrieval.coverage(kpts, np.array([], np.int64), size, 4) == 0.0
+
+
+def test_pairs_to_match_keeps_every_candidate():
+    names = ["a", "b", "c", "d"]
+    overlap = np.eye(4, dtype=np.float32)
+    overlap[0, 3] = overlap[3, 0] = 0.2  # shares tracks through a third view: matched too
+    overlap[1, 2] = overlap[2, 1] = 0.05  # below min_overlap, but a candidate: matched
+    candidates = [(2, 1), (0, 1), (1, 2)]  # either order, repeated: once each, in row order
+    assert retrieval.pairs_to_match(overlap, names, candidates, 0.1) == [
+        ("a", "b"),
+        ("a", "d"),
+        ("b", "c"),
+    ]
+    assert retrieval.pairs_to_match(overlap, names, [], 0.3) == []
 
 
 def test_unknown_option():
@@ -139,7 +146,7 @@ def test_unknown_option():
 
 SYNTH_IMAGES = 20  # 24 views take 1.3x as long; the numbers for 24 are in the report
 SYNTH_SIZE = (320, 240)
-FEATURES_CONF = {"type": "sift", "max_keypoints": 1024, "resize_max": 1024}
+FEATURES_CONF = {"type": "disk", "max_keypoints": 1024, "resize_max": 1024}
 
 
 @pytest.fixture(scope="module", params=[0, 1, 2], ids=lambda s: f"seed{s}")
@@ -155,67 +162,57 @@ def occluded_scene(request, tmp_path_factory) -> tuple[Path, list[str], np.ndarr
     features = root / "features.h5"
     extract(root / "images", features, FEATURES_CONF, progress=False)
     names = list_feature_names(features)
-    truth = np.load(root / "gt" / "overlap.npy")
+    truth = np.load(root / "gt" / "covisibility.npy")
     assert truth.shape == (len(names), len(names)) == (SYNTH_IMAGES, SYNTH_IMAGES)
     return features, names, truth
 
 
-def _evaluate(estimate: np.ndarray, truth: np.ndarray, names: list[str]) -> dict[str, float]:
-    """On the pairs the pipeline will match (default ``min_overlap``): recall of the pairs with
-    max(O[i, j], O[j, i]) >= 0.1 / 0.2, precision (share of kept pairs with that >= 0.1 / 0.05),
-    the share of all pairs kept; Spearman rho over pairs with a true overlap."""
-    n = len(names)
-    iu = np.triu_indices(n, 1)
-    true_sym = np.maximum(truth, truth.T)[iu]
-    est_sym = np.maximum(estimate, estimate.T)[iu]
-    kept = retrieval.pairs_from_overlap(estimate, names, retrieval.default_conf["min_overlap"])
-    index = {name: i for i, name in enumerate(names)}
-    kept_mask = np.zeros((n, n), bool)
-    for a, b in kept:
-        kept_mask[index[a], index[b]] = True
-    kept_mask = kept_mask[iu]
-    positive = true_sym > 0
+def _evaluate(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Against the true D2-Net overlap, over all pairs: Spearman, mean absolute error, and the
+    recall of the pairs with a true overlap >= 0.1 among those the estimate puts >= 0.1."""
+    iu = np.triu_indices(len(truth), 1)
+    est, ref = estimate[iu], truth[iu]
     return {
-        "recall@0.1": float(kept_mask[true_sym >= 0.1].mean()),
-        "recall@0.2": float(kept_mask[true_sym >= 0.2].mean()),
-        "precision@0.1": float((true_sym[kept_mask] >= 0.1).mean()),
-        "precision@0.05": float((true_sym[kept_mask] >= 0.05).mean()),
-        "kept": len(kept) / len(true_sym),
-        "spearman": float(spearmanr(est_sym[positive], true_sym[positive]).statistic),
+        "spearman": float(spearmanr(est, ref).statistic),
+        "mae": float(np.abs(est - ref).mean()),
+        "recall@0.1": float((est[ref >= 0.1] >= 0.1).mean()),
     }
 
 
-def _check_quality(features: Path, names: list[str], truth: np.ndarray, conf: dict) -> None:
+def _check_quality(features: Path, names: list[str], truth: np.ndarray, conf: dict) -> dict:
     start = time.perf_counter()
     estimate = retrieval.estimate_overlap(features, names, conf)
     elapsed = time.perf_counter() - start
     assert estimate.dtype == np.float32 and estimate.shape == truth.shape
     assert estimate.min() >= 0 and estimate.max() <= 1
+    np.testing.assert_array_equal(estimate, estimate.T)
     np.testing.assert_array_equal(np.diag(estimate), 1)
-    m = _evaluate(estimate, truth, names)
+    m = _evaluate(estimate, truth)
     print(" ".join(f"{k} {v:.3f}" for k, v in m.items()), f"estimate took {elapsed:.1f}s")
-    # Measured on seeds 0/1/2 (20 views, 320x240, exhaustive): recall@0.1 1.00/0.96/0.97,
-    # recall@0.2 1.00/0.97/0.99, precision@0.1 0.74/0.72/0.77, precision@0.05 0.84/0.88/0.92,
-    # kept 0.96/0.72/0.77 of all pairs (72/54/61% have a true overlap >= 0.1), spearman
-    # 0.94/0.81/0.89. Pairs of 0.1-0.2 true overlap are mostly views 60-130 degrees apart that
-    # SIFT cannot verify: propagation along verified pairs reaches them.
-    assert m["recall@0.1"] >= 0.95
-    assert m["spearman"] >= 0.7
-    # the pairs kept beyond those are mostly co-visible too (of all pairs, 75-81% are >= 0.05)
-    assert m["precision@0.05"] >= 0.8
-    assert m["recall@0.2"] >= 0.95
+    return m
 
 
 def test_overlap_matches_truth(occluded_scene):
-    _check_quality(*occluded_scene, {})
+    m = _check_quality(*occluded_scene, {})
+    # Measured on seeds 0/1/2 (20 views 10 degrees apart, 320x240, DISK 1024, all pairs):
+    # spearman 0.96/0.83/0.81, mae 0.104/0.078/0.079, recall@0.1 0.61/0.57/0.55. The estimate
+    # is low on wide pairs, whose features do not match (the truth counts every surface sample
+    # both views see): a third to two fifths of the pairs with a true overlap of 0.1 or more
+    # get less. Pair selection does not depend on it (every candidate pair is matched).
+    assert m["spearman"] >= 0.75
+    assert m["mae"] <= 0.12
+    assert m["recall@0.1"] >= 0.5
 
 
 def test_overlap_matches_truth_with_shortlist(occluded_scene, request):
     if request.node.callspec.id != "seed1":
-        pytest.skip("one seed is enough for the shortlist path (the hardest seed)")
+        pytest.skip("one seed is enough for the shortlist path")
     features, names, truth = occluded_scene
-    # recall@0.1 0.96 with top_k 10 (as exhaustive); 0.95 with top_k 8
-    _check_quality(features, names, truth, {"exhaustive_below": 0, "top_k": 10})
+    # the shortlist checks fewer pairs; tracks through third views fill the others
+    m = _check_quality(features, names, truth, {"exhaustive_below": 0, "top_k": 6})
+    # measured: spearman 0.81, mae 0.079 (all pairs checked: 0.83, 0.078)
+    assert m["spearman"] >= 0.75
+    assert m["mae"] <= 0.1
 
 
 def test_estimate_is_deterministic(occluded_scene, request):
@@ -223,21 +220,20 @@ def test_estimate_is_deterministic(occluded_scene, request):
         pytest.skip("once is enough")
     features, names, _ = occluded_scene
     names = names[:12]
-    conf = {"exhaustive_below": 0, "top_k": 3, "seed": 3, "propagation_hops": 0}
+    conf = {"exhaustive_below": 0, "top_k": 3, "seed": 3, "third_views": False}
     conf["kmeans_samples"] = 6000  # faster; the shortlist test runs the default
     a = retrieval.estimate_overlap(features, names, conf)
     np.testing.assert_array_equal(a, retrieval.estimate_overlap(features, names, conf))
-    descs = retrieval.global_descriptors(features, names, conf)
-    # without propagation, pairs that are not shortlisted are 0
-    checked = set(retrieval.shortlist(descs, 3))
+    checked = set(retrieval.candidate_pairs(features, names, conf))
     assert len(checked) < 12 * 11 // 2
-    for i, j in np.argwhere(a + a.T):
+    # without third views, pairs that are not shortlisted are 0
+    for i, j in np.argwhere(a > 0):
         assert i == j or (min(i, j), max(i, j)) in checked
     # neighbours in the camera sequence see most of each other: retrieval finds them
     assert sum((i, i + 1) in checked for i in range(11)) >= 9
-    # propagation only adds: every checked value stays, some unchecked pairs become non-zero
-    b = retrieval.estimate_overlap(features, names, {**conf, "propagation_hops": 16})
-    assert (b >= a).all() and (b > a).sum() > 0
+    # tracks through third views: the checked pairs keep a value, unchecked pairs gain one
+    b = retrieval.estimate_overlap(features, names, {**conf, "third_views": True})
+    assert ((a > 0) <= (b > 0)).all() and ((b > 0) & (a == 0)).sum() > 0
 
 
 def test_check_pairs_batched_as_single(occluded_scene, request):
@@ -248,101 +244,38 @@ def test_check_pairs_batched_as_single(occluded_scene, request):
     feats = [retrieval._check_features(features, n, 1024) for n in names[:6]]
     pairs = [(i, j) for i in range(6) for j in range(i + 1, 6)]
     batched = retrieval.check_pairs(feats, pairs, conf)
-    for (i, j), (num, cov0, cov1, _) in zip(pairs, batched, strict=True):
+    for (i, j), inliers in zip(pairs, batched, strict=True):
         single = retrieval.check_pair(feats[i], feats[j], conf)
         # the same similarities up to the rounding of a larger product
-        assert abs(num - single[0]) <= 2
-        assert cov0 == pytest.approx(single[1], abs=0.05)
-        assert cov1 == pytest.approx(single[2], abs=0.05)
+        assert abs(len(inliers) - len(single)) <= 2
+        common = {tuple(m) for m in inliers} & {tuple(m) for m in single}
+        assert len(common) >= min(len(inliers), len(single)) - 2
         if i + 1 == j:  # 10 degrees apart, at least a third co-visible
-            assert num >= 30 and min(cov0, cov1) > 0.3
-            assert max(truth[i, j], truth[j, i]) > 0.3
+            assert len(inliers) >= 30
+            assert truth[i, j] > 0.3
 
 
-def test_propagate_exact():
-    # 0 <-> 1 <-> 2 <-> 3, a chain; values O[src, dst]
-    src = np.array([0, 1, 1, 2, 2, 3])
-    dst = np.array([1, 0, 2, 1, 3, 2])
-    w = np.array([0.8, 0.6, 0.5, 0.5, 0.4, 0.9])
-    out = retrieval.propagate(src, dst, w, 4, hops=1, floor=0.01)
-    np.testing.assert_allclose(out[0, 2], 0.8 * 0.5, rtol=1e-6)
-    np.testing.assert_allclose(out[2, 0], 0.5 * 0.6, rtol=1e-6)
-    assert out[0, 3] == 0  # two hops away
-    out = retrieval.propagate(src, dst, w, 4, hops=2, floor=0.01, gain=2.0)
-    np.testing.assert_allclose(out[0, 2], 0.8 * min(1, 2 * 0.5), rtol=1e-6)
-    np.testing.assert_allclose(out[0, 3], 0.8 * 1.0 * min(1, 2 * 0.4), rtol=1e-6)
-    np.testing.assert_allclose(out[0, 1], 0.8)  # direct values stay when larger
-    assert (np.diag(out) == 0).all()
-    assert retrieval.propagate(src, dst, w, 4, hops=2, floor=0.3)[0, 3] == 0  # 0.8*.5*.4 < .3
-    # the exponent flattens every step after the first
-    out = retrieval.propagate(src, dst, w, 4, hops=2, floor=0.01, exponent=0.5)
-    np.testing.assert_allclose(out[0, 3], 0.8 * 0.5**0.5 * 0.4**0.5, rtol=1e-6)
-    np.testing.assert_allclose(out[3, 0], 0.9 * 0.5**0.5 * 0.6**0.5, rtol=1e-6)
-    empty = np.zeros(0, np.int64)
-    assert not retrieval.propagate(empty, empty, np.zeros(0), 3, hops=2, floor=0.01).any()
-
-
-def _rot_y(degrees: float) -> np.ndarray:
-    a = np.deg2rad(degrees)
-    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-
-
-def test_relative_rotation_from_fundamental():
-    rng = np.random.default_rng(0)
-    size = np.array([320, 240])
-    k = retrieval._guess_calibration(size)
-    points = rng.uniform((-2, -1.5, 4), (2, 1.5, 7), (200, 3))
-    rot, t = _rot_y(20), np.array([-1.0, 0.1, 0.2])  # camera 1 from camera 0
-
-    def project(x: np.ndarray) -> np.ndarray:
-        uv = x @ k.T
-        return uv[:, :2] / uv[:, 2:]
-
-    pts0, pts1 = project(points), project(points @ rot.T + t)
-    fmat, _ = cv2.findFundamentalMat(pts0, pts1, cv2.FM_8POINT)
-    est = retrieval.relative_rotation(fmat, pts0, pts1, (size, size))
-    assert retrieval.turn_angle(est) == pytest.approx(20, abs=0.5)
-    np.testing.assert_allclose(est, rot, atol=0.01)
-    # a degenerate fundamental matrix gives the identity
-    np.testing.assert_array_equal(
-        retrieval.relative_rotation(np.zeros((3, 3)), pts0, pts1, (size, size)), np.eye(3)
-    )
-
-
-def test_propagate_drops_narrow_paths():
-    # a chain 0-1-2-3 of views turning by 10 degrees each: 0-2 turns by 20, 0-3 by 30
-    src = np.array([0, 1, 1, 2, 2, 3])
-    dst = np.array([1, 0, 2, 1, 3, 2])
-    w = np.full(6, 0.8)
-    rot = np.stack([_rot_y(10 if a < b else -10) for a, b in zip(src, dst, strict=True)])
-    out = retrieval.propagate(src, dst, w, 4, hops=4, floor=0.01, rotation=rot, min_angle=25)
-    assert out[0, 2] == 0 and out[1, 3] == 0  # 20 degrees: would have been verified
-    np.testing.assert_allclose(out[0, 3], 0.8**3, rtol=1e-6)
-    np.testing.assert_allclose(out[3, 0], 0.8**3, rtol=1e-6)
-    np.testing.assert_allclose(out[0, 1], 0.8)  # direct pairs stay whatever their angle
-    # turning back and forth does not add up: 0 -> 1 -> 0' seen as 0 degrees
-    rot_back = np.stack([_rot_y(10 if a % 2 == 0 else -10) for a in src])
-    out = retrieval.propagate(src, dst, w, 4, hops=4, floor=0.01, rotation=rot_back, min_angle=5)
-    assert out[0, 2] == 0 and out[0, 3] > 0  # 0-2: +10 then -10; 0-3: +10 -10 +10
-
-
-def test_propagate_finds_the_best_path():
-    # a weak direct pair 0-3 and a strong path 0-1-2-3, then 3-4: the strong path has more
-    # pairs, so it is found in a later round and improves what the weak one gave 4
-    edges = {(0, 1): 0.9, (1, 2): 0.9, (2, 3): 0.9, (0, 3): 0.1, (3, 4): 0.9}
-    src = np.array([i for i, j in edges] + [j for i, j in edges])
-    dst = np.array([j for i, j in edges] + [i for i, j in edges])
-    w = np.array(list(edges.values()) * 2)
-    out = retrieval.propagate(src, dst, w, 5, hops=1, floor=1e-3)
-    np.testing.assert_allclose(out[0, 4], 0.1 * 0.9, rtol=1e-6)
-    out = retrieval.propagate(src, dst, w, 5, hops=2, floor=1e-3)
-    np.testing.assert_allclose(out[0, 3], 0.9**3, rtol=1e-6)
-    np.testing.assert_allclose(out[0, 4], 0.1 * 0.9, rtol=1e-6)  # 0-1-2-3-4 has 4 pairs
-    for hops in (3, 50):  # converged: more rounds change nothing
-        out = retrieval.propagate(src, dst, w, 5, hops=hops, floor=1e-3)
-        np.testing.assert_allclose(out[0, 4], 0.9**4, rtol=1e-6)
-        np.testing.assert_allclose(out[4, 0], 0.9**4, rtol=1e-6)
-        assert (np.diag(out) == 0).all()  # paths back to the start give nothing
+def test_check_tracks_join_pairs_through_third_views():
+    # three images see the same 40 points: 0-1 and 1-2 verify, 0-2 is not checked
+    rng = np.random.default_rng(4)
+    desc = retrieval._normalize(rng.normal(size=(40, 16)).astype(np.float32))
+    pts, parallax = rng.uniform(0, 300, (40, 2)), rng.uniform(0.5, 1.5, (40, 1))
+    feats = []
+    for shift in (0.0, 10.0, 20.0):  # a sideways move: parallax along one direction
+        feats.append(
+            {
+                "keypoints": (pts + parallax * [shift, 0.3 * shift]).astype(np.float32),
+                "descriptors": desc,
+                "image_size": np.array([320, 320]),
+            }
+        )
+    feats[1]["keypoints"][:10] += [-12.0, 40.0]  # 10 of image 1 leave their epipolar lines
+    conf = retrieval._conf({"min_inliers": 10})
+    track_ids, verified = retrieval.check_tracks(feats, [(0, 1), (1, 2)], conf)
+    assert verified == [(0, 1), (1, 2)]
+    assert all((t[10:] >= 0).all() for t in track_ids)
+    np.testing.assert_array_equal(track_ids[0][10:], track_ids[2][10:])  # through image 1
+    assert (track_ids[1][:10] == -1).all()
 
 
 def test_run_writes_and_skips(tmp_path):
@@ -372,15 +305,14 @@ def test_run_writes_and_skips(tmp_path):
     assert paths["images"].read_text().splitlines() == names
     overlap = np.load(paths["overlap"])
     assert overlap.dtype == np.float32 and overlap.shape == (6, 6)
-    expected = [
-        (names[0], names[1]),
-        (names[0], names[2]),
-        (names[1], names[2]),
-        (names[3], names[4]),
-        (names[3], names[5]),
-        (names[4], names[5]),
+    # six images: every pair is matched, whatever the check says
+    expected = retrieval.exhaustive_pairs(names)
+    assert read_pairs(paths["pairs"]) == expected
+    # the two sets of three share every track among themselves and nothing across
+    np.testing.assert_array_equal(overlap > 0.9, np.kron(np.eye(2), np.ones((3, 3))) > 0)
+    assert retrieval.pairs_from_overlap(overlap, names) == [
+        (names[a], names[b]) for a, b in [(0, 1), (0, 2), (1, 2), (3, 4), (3, 5), (4, 5)]
     ]
-    assert read_pairs(paths["pairs"]) == retrieval.pairs_from_overlap(overlap, names) == expected
     assert not list(out.glob("*.tmp*"))
 
     def edit_pairs() -> None:
@@ -409,9 +341,9 @@ def test_run_writes_and_skips(tmp_path):
     edit_pairs()
     assert not redone()
 
-    edit_pairs()  # another conf: redo, with its pairs
-    retrieval.run(features, out, {"min_overlap": 1.01})
-    assert read_pairs(paths["pairs"]) == []
+    edit_pairs()  # another conf: redo, with its pairs (the shortlist, and the pairs sharing tracks)
+    retrieval.run(features, out, {"exhaustive_below": 0, "top_k": 1, "min_overlap": 1.01})
+    assert 3 <= len(read_pairs(paths["pairs"])) < len(expected)
     assert redone()
 
     edit_pairs()
@@ -423,3 +355,52 @@ def test_run_writes_and_skips(tmp_path):
     np.testing.assert_array_equal(np.load(paths["overlap"]), overlap)
     edit_pairs()
     assert not redone()
+
+
+def test_run_with_a_given_overlap(tmp_path):
+    rng = np.random.default_rng(0)
+    features = tmp_path / "features.h5"
+    names = [f"img{i}.png" for i in range(4)]
+    with h5py.File(features, "w") as fd:
+        for name in names:
+            write_features(
+                fd,
+                name,
+                {
+                    "keypoints": rng.uniform(0, 320, (50, 2)).astype(np.float32),
+                    "descriptors": rng.normal(size=(50, 16)).astype(np.float32),
+                    "scores": np.linspace(1, 0, 50),
+                    "image_size": np.array([320, 320]),
+                },
+            )
+    # the user's rows in another order: img3, img2, img1, img0
+    mine = np.array(
+        [[1, 0.5, 0, 0.2], [0.5, 1, 0.05, 0], [0, 0.05, 1, 0], [0.2, 0, 0, 1]], np.float32
+    )
+    np.save(tmp_path / "mine.npy", mine)
+    (tmp_path / "names.txt").write_text("\n".join(reversed(names)) + "\n")
+    out = tmp_path / "out"
+    paths = retrieval.run(
+        features, out, overlap_path=tmp_path / "mine.npy", names_path=tmp_path / "names.txt"
+    )
+    np.testing.assert_array_equal(np.load(paths["overlap"]), mine[::-1, ::-1])
+    assert read_pairs(paths["pairs"]) == retrieval.exhaustive_pairs(names)  # 4 images: all
+    # above exhaustive_below, the pairs are the user's co-visible ones
+    paths = retrieval.run(
+        features,
+        out,
+        {"exhaustive_below": 2},
+        overlap_path=tmp_path / "mine.npy",
+        names_path=tmp_path / "names.txt",
+    )
+    assert read_pairs(paths["pairs"]) == [("img0.png", "img3.png"), ("img2.png", "img3.png")]
+    # another file: redone
+    np.save(tmp_path / "mine.npy", np.eye(4))
+    paths = retrieval.run(
+        features,
+        out,
+        {"exhaustive_below": 2},
+        overlap_path=tmp_path / "mine.npy",
+        names_path=tmp_path / "names.txt",
+    )
+    assert read_pairs(paths["pairs"]) == []

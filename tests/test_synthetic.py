@@ -245,3 +245,53 @@ def test_load_ground_truth_real_scene():
         assert g["depth"] is None and (g["width"], g["height"]) == (1536, 1024)
         np.testing.assert_allclose(g["K"], rec.cameras[image.camera_id].calibration_matrix())
         np.testing.assert_allclose(g["R"], image.cam_from_world().rotation.matrix(), atol=1e-9)
+
+
+def test_covisibility_from_counts_exact():
+    from groupmatch.synthetic.geometry import covisibility_from_counts
+
+    # 3 images of 100 samples; 0 sees 60 of 1's surface and 1 sees 40 of 0's; 2 sees nothing
+    counts = np.array([[100, 40, 0], [60, 100, 0], [0, 0, 100]])
+    seen = np.array([40, 80, 0])  # samples of each seen by some other image
+    out = covisibility_from_counts(counts, seen)
+    # shared (40 + 60) / 2 = 50 over min(40, 80) = 40: above 1, clipped
+    np.testing.assert_allclose(out, [[1, 1, 0], [1, 1, 0], [0, 0, 1]])
+    counts[1, 0] = 20  # now shared (40 + 20) / 2 = 30 over min(40, 80)
+    np.testing.assert_allclose(covisibility_from_counts(counts, seen)[0, 1], 30 / 40)
+
+
+def test_covisibility_file_agrees_with_pixel_overlap(scene8):
+    O = np.load(scene8 / "gt" / "overlap.npy")
+    C = np.load(scene8 / "gt" / "covisibility.npy")
+    assert C.shape == (8, 8) and C.dtype == np.float32
+    np.testing.assert_array_equal(C, C.T)
+    np.testing.assert_array_equal(np.diag(C), 1)
+    iu = np.triu_indices(8, 1)
+    sym = (O + O.T)[iu] / 2
+    # same samples, other denominator (samples some other view sees <= all): never smaller
+    assert (C[iu] >= sym - 1e-6).all()
+    assert np.corrcoef(C[iu], sym)[0, 1] > 0.9
+
+
+def test_camera_spacing_and_rings():
+    scene = build_scene(np.random.default_rng(0), "occluded", 64)
+    default = camera_poses(np.random.default_rng(5), 12, scene)
+    same = camera_poses(np.random.default_rng(5), 12, scene, None)
+    for (r0, t0), (r1, t1) in zip(default, same, strict=True):
+        np.testing.assert_array_equal(r0, r1)
+        np.testing.assert_array_equal(t0, t1)
+
+    def centres(poses):
+        return np.array([-R.T @ t for R, t in poses])
+
+    def azimuth_steps(c):
+        return np.degrees(np.abs(np.angle(np.exp(1j * np.diff(np.arctan2(c[:, 1], c[:, 0]))))))
+
+    np.testing.assert_allclose(azimuth_steps(centres(default)), 10, atol=2.1)  # 10 +- 2 x 0.1
+    wide = centres(camera_poses(np.random.default_rng(5), 24, scene, 25.0))
+    # 14 views fit on a turn at 25 degrees: two rings, 1 m below and above, shifted by a half step
+    np.testing.assert_allclose(azimuth_steps(wide[:14]), 25, atol=5.1)
+    np.testing.assert_allclose(azimuth_steps(wide[14:]), 25, atol=5.1)
+    assert wide[:14, 2].max() < 1.7 and wide[14:, 2].min() > 1.7
+    with pytest.raises(GroupmatchError, match="spacing must be in"):
+        synthesize(Path("unused"), 4, spacing=0)

@@ -9,6 +9,9 @@
     out_dir/gt/points3D.txt       no points
     out_dir/gt/overlap.npy        (N, N) float32, O[i, j] = fraction of image i's pixels visible
                                   in image j (rows/cols in sorted name order; not symmetric)
+    out_dir/gt/covisibility.npy   (N, N) float32, the D2-Net overlap of the same surface samples:
+                                  shared over the smaller image's samples seen by another view
+                                  (symmetric; the scale of the overlap stage and of grouping)
 
 The scene is a closed room, so every pixel has a finite depth. The same arguments give
 byte-identical files.
@@ -22,7 +25,13 @@ import cv2
 import numpy as np
 
 from ..errors import GroupmatchError
-from .geometry import load_ground_truth, overlap_matrix, write_colmap_text
+from .geometry import (
+    covisibility_from_counts,
+    load_ground_truth,
+    pixel_overlap,
+    visibility_counts,
+    write_colmap_text,
+)
 from .render import render_view
 from .scene import PRESETS, build_scene, camera_poses
 
@@ -62,19 +71,24 @@ def synthesize(
     preset: str = "easy",
     textures: Path | None = None,
     size: tuple[int, int] = (640, 480),
+    spacing: float | None = None,
 ) -> Path:
     """Render ``num_images`` views of a synthetic scene with ground truth into ``out_dir``.
 
     preset: ``easy`` (a few boxes in a room), ``occluded`` (many boxes and pillars),
     ``repetitive`` (identical objects sharing one texture). textures: a folder of photos to
-    texture surfaces with; procedural textures if None. size: (width, height).
+    texture surfaces with; procedural textures if None. size: (width, height). spacing: degrees
+    between neighbouring views (default 10, or 360 / num_images if smaller); views that do not
+    fit on one ring go on further rings at other heights.
     """
     _check_args(num_images, preset, size)
+    if spacing is not None and not 0 < spacing <= 120:
+        raise GroupmatchError(f"spacing must be in (0, 120] degrees, got {spacing!r}.")
     width, height = int(size[0]), int(size[1])
     out_dir = Path(out_dir)
     scene_seq, camera_seq = np.random.SeedSequence(seed).spawn(2)
     scene = build_scene(np.random.default_rng(scene_seq), preset, width, textures)
-    poses = camera_poses(np.random.default_rng(camera_seq), num_images, scene)
+    poses = camera_poses(np.random.default_rng(camera_seq), num_images, scene, spacing)
 
     digits = max(3, len(str(num_images - 1)))
     names = [f"{k:0{digits}d}.png" for k in range(num_images)]
@@ -98,12 +112,13 @@ def synthesize(
         depths.append(depth)
 
     stride = max(1, round(width / 160))
-    overlap = overlap_matrix(
+    counts, seen, total = visibility_counts(
         depths,
         [gt[n]["K"] for n in names],
         [gt[n]["R"] for n in names],
         [gt[n]["t"] for n in names],
         stride=stride,
     )
-    np.save(out_dir / "gt" / "overlap.npy", overlap)
+    np.save(out_dir / "gt" / "overlap.npy", pixel_overlap(counts, total))
+    np.save(out_dir / "gt" / "covisibility.npy", covisibility_from_counts(counts, seen))
     return out_dir

@@ -354,18 +354,22 @@ def _pair_geometry(gt: dict[str, dict], name_i: str, name_j: str):
     return a["depth"](), (a["K"], a["R"], a["t"]), (b["K"], b["R"], b["t"]), b["depth"]()
 
 
-def overlap_matrix(
+def visibility_counts(
     depths: list[np.ndarray],
     Ks: list,
     Rs: list,
     ts: list,
     stride: int = 4,
     rel_tol: float = DEFAULT_REL_TOL,
-) -> np.ndarray:
-    """(N, N) float32 co-visibility: O[i, j] is the fraction of image i's pixels (on a grid with
-    ``stride``) that are visible in image j. Diagonal 1; not symmetric in general."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Surface samples (pixels on a grid with ``stride``) of each image and where they are seen.
+
+    Returns ``counts`` (N, N) int64, the samples of image i visible in image j (diagonal: all of
+    i's samples), ``seen`` (N,) the samples of i visible in at least one other image, and
+    ``total`` (N,) the samples of i."""
     n = len(depths)
-    out = np.eye(n, dtype=np.float32)
+    counts = np.zeros((n, n), np.int64)
+    seen = np.zeros(n, np.int64)
     for i in range(n):
         h, w = depths[i].shape
         cols, rows = np.meshgrid(
@@ -373,8 +377,39 @@ def overlap_matrix(
         )
         uv = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], -1).astype(np.float64)
         X, valid = _lift(uv, depths[i], Ks[i], Rs[i], ts[i])
+        anywhere = np.zeros(len(uv), bool)
+        counts[i, i] = len(uv)
         for j in range(n):
             if j != i:
                 _, vis = _visible(X, valid, Ks[j], Rs[j], ts[j], depths[j], rel_tol)
-                out[i, j] = vis.mean()
+                counts[i, j] = vis.sum()
+                anywhere |= vis
+        seen[i] = anywhere.sum()
+    return counts, seen, np.diag(counts).copy()
+
+
+def overlap_matrix(*args, **kwargs) -> np.ndarray:
+    """(N, N) float32 co-visibility: O[i, j] is the fraction of image i's pixels (on a grid with
+    ``stride``) that are visible in image j. Diagonal 1; not symmetric in general. Arguments as
+    :func:`visibility_counts`."""
+    counts, _, total = visibility_counts(*args, **kwargs)
+    return pixel_overlap(counts, total)
+
+
+def pixel_overlap(counts: np.ndarray, total: np.ndarray) -> np.ndarray:
+    """:func:`overlap_matrix` from :func:`visibility_counts`."""
+    out = (counts / np.maximum(total, 1)[:, None]).astype(np.float32)
+    np.fill_diagonal(out, 1.0)
+    return out
+
+
+def covisibility_from_counts(counts: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """(N, N) float32, the D2-Net overlap of dense surface samples: the samples two images
+    share, ``(counts[i, j] + counts[j, i]) / 2``, over the smaller of the two images' samples
+    that some other image sees (a reconstruction's points need two views). Symmetric,
+    diagonal 1: the truth that ``tracks.track_covisibility`` estimates from features."""
+    shared = (counts + counts.T) / 2
+    out = shared / np.maximum(np.minimum.outer(seen, seen), 1)
+    out = np.clip(out, 0.0, 1.0).astype(np.float32)
+    np.fill_diagonal(out, 1.0)
     return out

@@ -192,18 +192,28 @@ def look_at(
 
 
 def camera_poses(
-    rng: np.random.Generator, num_images: int, scene: Scene
+    rng: np.random.Generator, num_images: int, scene: Scene, spacing: float | None = None
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Cameras on an arc around the scene, ~10 degrees apart, at slightly varying heights, each
-    looking near the scene centre."""
-    step = np.radians(min(10.0, 360.0 / num_images))
+    """Cameras on an arc around the scene, ``spacing`` degrees apart (default ~10), at slightly
+    varying heights, each looking near the scene centre. Views that do not fit on one turn go
+    on further rings, spread between 1 m below and above the first, each ring shifted by a
+    fraction of a step, so that neighbours on different rings are also far apart."""
+    if spacing is None:
+        step_deg, per_ring = min(10.0, 360.0 / num_images), num_images
+    else:
+        step_deg = float(spacing)
+        per_ring = max(1, int(360.0 // step_deg))
+    rings = -(-num_images // per_ring)
+    step = np.radians(step_deg)
     start = rng.uniform(0, 2 * np.pi)
     phase = rng.uniform(0, 2 * np.pi)
     poses = []
     for k in range(num_images):
-        phi = start + (k + rng.uniform(-0.1, 0.1)) * step
+        ring, slot = divmod(k, per_ring)
+        lift = 0.0 if rings == 1 else 2.0 * ring / (rings - 1) - 1.0
+        phi = start + (slot + ring / rings + rng.uniform(-0.1, 0.1)) * step
         r = scene.camera_radius * rng.uniform(0.95, 1.05)
-        z = 1.7 + 0.35 * np.sin(phase + 0.7 * k) + rng.uniform(-0.05, 0.05)
+        z = 1.7 + 0.35 * np.sin(phase + 0.7 * k) + rng.uniform(-0.05, 0.05) + lift
         centre = np.array([r * np.cos(phi), r * np.sin(phi), z])
         target = scene.centre + rng.uniform(-0.3, 0.3, 3) * (1, 1, 0.5)
         poses.append(look_at(centre, target, roll=rng.uniform(-0.05, 0.05)))
