@@ -96,6 +96,23 @@ def test_write_report(run):
     assert html.escape((out / "config.yaml").read_text()) in page
 
 
+def test_report_lists_the_groups_and_what_matched(run, tmp_path):
+    from groupmatch.grouping import write_groups
+
+    out, images = run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("report*"))
+    write_groups(copy / "groups.json", [["001.png", "000.png"], ["002.png"], ["003.png"]], {})
+    summary = json.loads((copy / "summary.json").read_text())
+    summary.update(groups=3, group_sizes={"1": 2, "2": 1}, intra_pairs=1, passes=2, pass_pairs=4)
+    summary["pairwise_pairs"] = 3
+    (copy / "summary.json").write_text(json.dumps(summary))
+    page = write_report(copy, images).read_text()
+    assert "<li>group 1: 001.png, 000.png</li><li>alone: 002.png, 003.png</li>" in page
+    assert '<td>group sizes (size: count)</td><td class="v">1: 2, 2: 1</td>' in page
+    assert '<td>pairs in CoMatcher passes</td><td class="v">4</td>' in page
+
+
 def test_report_without_images_and_stale_pictures(run, tmp_path):
     out, images = run
     copy = tmp_path / "out"
