@@ -5,7 +5,7 @@ data:
   size: [320, 240]                 # rendered image size (width, height)
   images_per_scene: 16             # cameras ~10 degrees apart on an arc
   presets: [occluded, repetitive]
-  textures: /work/shared/datasets/textures
+  textures: ../shared/datasets/textures  # relative to where groupmatch train runs (the project root)
   val_texture_split: 240           # bsds500 photos [0, 240) train; the rest + misc validation
   train_scenes: 4
   train_seed: 1000

@@ -42,7 +42,7 @@ default_config = {
         "size": [320, 240],
         "images_per_scene": 16,
         "presets": ["occluded", "repetitive"],
-        "textures": "/work/shared/datasets/textures",
+        "textures": "../shared/datasets/textures",  # beside the project root
         "val_texture_split": 240,
         "train_scenes": 16,
         "train_seed": 1000,
