@@ -66,9 +66,9 @@ def file_digest(path: str | Path) -> str | None:
 def grouping_settings(params: dict, source: dict) -> dict:
     """The grouping stage's settings: Algorithm 1's parameters (as ``grouping.run`` takes them)
     and where its input was read."""
-    keys = ("theta_min", "theta_max", "max_size", "score_norm")
+    keys = ("theta_min", "theta_max", "max_size", "score_norm", "require_covisible")
     return {
-        "grouping": {k: params[k] for k in keys},
+        "grouping": {k: params[k] for k in keys if k in params},
         "pairs": {"min_overlap": params["min_overlap"]},
         "source": source,
     }
@@ -90,6 +90,9 @@ def stage_settings(config: dict, images: list[str] | None = None) -> dict[str, d
         overlap["images"] = names_digest(images)
     if config["pairs"]["mode"] == "file" and config["pairs"]["file"]:
         overlap["pairs_file_sha1"] = file_digest(config["pairs"]["file"])
+    for key in ("overlap", "overlap_names"):  # a user's co-visibility, by content
+        if config["pairs"].get(key):
+            overlap[f"{key}_sha1"] = file_digest(config["pairs"][key])
     grouping = grouping_settings(
         {**config["grouping"], "min_overlap": config["pairs"]["min_overlap"]},
         PIPELINE_GROUPING_SOURCE,
