@@ -19,10 +19,20 @@ from groupmatch.errors import GroupmatchError, Terminated
 logger = logging.getLogger("groupmatch")
 
 
+class _Formatter(logging.Formatter):
+    """``groupmatch: ...``, and ``groupmatch: warning: ...`` (or ``error:``) above INFO."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        level = "error: " if record.levelno >= logging.ERROR else "warning: "
+        prefix = level if record.levelno >= logging.WARNING else ""
+        return f"groupmatch: {prefix}{super().format(record)}"
+
+
 def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
-    """Messages to stderr as ``groupmatch: ...``; --quiet keeps warnings and errors only."""
+    """Messages to stderr as ``groupmatch: ...`` (warnings ``groupmatch: warning: ...``); --quiet
+    keeps warnings and errors only."""
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("groupmatch: %(message)s"))
+    handler.setFormatter(_Formatter("%(message)s"))
     handler.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
     logger.handlers[:] = [
         h
@@ -31,6 +41,32 @@ def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
     ] + [handler]
     logger.setLevel(logging.DEBUG)
     logger.propagate = False
+
+
+def config_value(dotted: str):
+    """The default of a key of :class:`~groupmatch.config.Config`, e.g. ``features.type``."""
+    from groupmatch.config import Config
+
+    value = Config()
+    for part in dotted.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def config_default(dotted: str) -> str:
+    """``[default: VALUE]`` of a Config key, for the help of a flag that defaults to None so that
+    a preset (``--config``) can set it: only a flag given overrides the preset, and the help still
+    shows the value a run takes without either."""
+    return f"[default: {config_value(dotted)}]"
+
+
+def max_keypoints_default() -> str:
+    """``[default: DISK 2048, SIFT 8192]``: the extractor's own, as ``features.max_keypoints``
+    None means."""
+    from groupmatch.config import DEFAULT_MAX_KEYPOINTS
+
+    each = ", ".join(f"{kind.upper()} {n}" for kind, n in DEFAULT_MAX_KEYPOINTS.items())
+    return f"[default: {each}]"
 
 
 def _raise_terminated(signum, frame):

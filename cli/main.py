@@ -12,8 +12,15 @@ from pathlib import Path
 import click
 
 from groupmatch.errors import GroupmatchError
+from groupmatch.text import of_total, plural
 
-from .common import friendly_errors, setup_logging
+from .common import (
+    config_default,
+    config_value,
+    friendly_errors,
+    max_keypoints_default,
+    setup_logging,
+)
 
 logger = logging.getLogger("groupmatch")
 
@@ -28,7 +35,7 @@ def _size(value: str) -> tuple[int, int]:
     return w, h
 
 
-@click.group()
+@click.group(context_settings={"show_default": True})
 @click.version_option(package_name="groupmatch")
 def main() -> None:
     """Groupwise multi-view matching (CoMatcher) from photos to COLMAP reconstructions."""
@@ -49,24 +56,58 @@ def _overrides(**values) -> dict:
 
 
 FEATURES = click.Choice(["disk", "sift"])
+DEVICES = click.Choice(["auto", "cpu", "cuda"])
+DEVICE_HELP = "Where the networks run; auto: CUDA when available, else the CPU."
+MAX_KEYPOINTS_HELP = f"Keypoints per image. {max_keypoints_default()}"
+RESIZE_HELP = "Longest image side for feature extraction, in pixels."
+
+# reconstruct's flags default to None: only a flag given overrides --config's preset; their help
+# shows the value a run takes without either (config_default reads it from Config).
 
 
 @main.command()
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--config", "config_path", type=click.Path(path_type=Path), help="YAML preset.")
-@click.option("--features", type=FEATURES, help="Local features (default disk).")
-@click.option("--max-keypoints", type=int, help="Keypoints per image.")
-@click.option("--resize-max", type=int, help="Longest image side for feature extraction.")
-@click.option("--matcher", type=click.Choice(["comatcher", "lightglue", "nn"]))
-@click.option("--pairs", type=click.Choice(["retrieval", "exhaustive"]), help="Which pairs.")
-@click.option("--pairs-file", help="hloc pairs list (name0 name1 a line): match only these.")
-@click.option("--image-list", help="File of image names (one a line): use only these.")
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(path_type=Path),
+    help="YAML preset (e.g. configs/fast.yaml); the flags given override it "
+    "[default: none, the defaults shown here].",
+)
+@click.option(
+    "--features", type=FEATURES, help=f"Local features. {config_default('features.type')}"
+)
+@click.option("--max-keypoints", type=int, help=MAX_KEYPOINTS_HELP)
+@click.option(
+    "--resize-max", type=int, help=f"{RESIZE_HELP} {config_default('features.resize_max')}"
+)
+@click.option(
+    "--matcher",
+    type=click.Choice(["comatcher", "lightglue", "nn"]),
+    help="comatcher: groupwise (CoMatcher); lightglue: pairwise LightGlue; nn: mutual nearest "
+    f"neighbours. {config_default('matcher.type')}",
+)
+@click.option(
+    "--pairs",
+    type=click.Choice(["retrieval", "exhaustive"]),
+    help="Which pairs to match: retrieval: those of the overlap estimate (pairs.txt); "
+    f"exhaustive: every pair. {config_default('pairs.mode')}",
+)
+@click.option(
+    "--pairs-file",
+    help="hloc pairs list (name0 name1 a line): match only these [default: none, --pairs].",
+)
+@click.option(
+    "--image-list",
+    help="File of image names (one a line): use only these [default: every image in IMAGES].",
+)
 @click.option(
     "--overlap",
     "overlap_path",
     type=click.Path(path_type=Path),
-    help="Your own co-visibility (.npy, N x N in [0,1], symmetric) instead of the estimate.",
+    help="Your own co-visibility (.npy, N x N in [0,1], symmetric) instead of the estimate "
+    "[default: none, the estimate].",
 )
 @click.option(
     "--names",
@@ -74,20 +115,42 @@ FEATURES = click.Choice(["disk", "sift"])
     type=click.Path(path_type=Path),
     help="With --overlap: its rows' image names, one a line [default: the images, sorted].",
 )
-@click.option("--mapper", type=click.Choice(["incremental", "global"]), help="COLMAP or GLOMAP.")
-@click.option("--camera-model", help="COLMAP camera model of one known, shared camera.")
-@click.option("--camera-params", help='Its parameters in COLMAP\'s order, e.g. "f,cx,cy".')
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]))
+@click.option(
+    "--mapper",
+    type=click.Choice(["incremental", "global"]),
+    help=f"incremental: COLMAP's mapper; global: GLOMAP. {config_default('mapping.mapper')}",
+)
+@click.option(
+    "--camera-model",
+    help="COLMAP camera model of one known camera shared by all images, kept fixed "
+    "[default: none, intrinsics estimated].",
+)
+@click.option(
+    "--camera-params",
+    help='Its parameters in COLMAP\'s order, e.g. "f,cx,cy" [default: none].',
+)
+@click.option("--device", type=DEVICES, help=f"{DEVICE_HELP} {config_default('device')}")
 @click.option(
     "--executor",
     type=click.Choice(["local", "ray"]),
-    help="Run features, overlap and matching in this process (default) or as Ray tasks.",
+    help="Run features, overlap and matching in this process or as Ray tasks "
+    f"{config_default('executor.type')}.",
 )
-@click.option("--ray-address", help="A running Ray cluster (e.g. ray://head:10001, auto).")
-@click.option("--seed", type=int)
+@click.option(
+    "--ray-address",
+    help="A running Ray cluster (e.g. ray://head:10001, auto); implies --executor ray "
+    "[default: none, start a local Ray instance].",
+)
+@click.option(
+    "--seed",
+    type=int,
+    help=f"Seed of every random step (RANSAC, k-means). {config_default('seed')}",
+)
 @click.option("--overwrite", is_flag=True, help="Replace groupmatch's files in OUT and start over.")
 @click.option(
-    "--weights", help="Another checkpoint: LightGlue's, or CoMatcher's multi-view blocks."
+    "--weights",
+    help="Another checkpoint: LightGlue's, or CoMatcher's multi-view blocks "
+    "[default: the shipped weights].",
 )
 @click.option("--quiet", is_flag=True, help="No progress bars, warnings and errors only.")
 @click.option("--verbose", is_flag=True, help="Debug messages too.")
@@ -158,26 +221,31 @@ def reconstruct(
     )
     summary = run(images, out, config, overwrite=overwrite, progress=not quiet)
     click.echo(
-        f"registered {summary['registered']}/{summary['total']} images, "
-        f"{summary['num_points3D']} points, track length {summary['mean_track_length']:.2f}, "
-        f"{summary['pairs']} pairs ({matched_by(summary)}), "
-        f"{summary['num_models']} model(s) in {out / 'sparse'}"
+        f"registered {of_total(summary['registered'], summary['total'], 'image')}, "
+        f"{plural(summary['num_points3D'], 'point')}, "
+        f"track length {summary['mean_track_length']:.2f}, "
+        f"{plural(summary['pairs'], 'pair')} ({matched_by(summary)}), "
+        f"{plural(summary['num_models'], 'model')} in {out / 'sparse'}"
     )
 
 
 @main.command()
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--features", type=FEATURES, default="disk", show_default=True)
-@click.option("--max-keypoints", type=int)
-@click.option("--resize-max", type=int)
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option(
+    "--features", type=FEATURES, default=config_value("features.type"), help="Local features."
+)
+@click.option("--max-keypoints", type=int, help=MAX_KEYPOINTS_HELP)
+@click.option(
+    "--resize-max", type=int, help=f"{RESIZE_HELP} {config_default('features.resize_max')}"
+)
+@click.option("--device", type=DEVICES, default=config_value("device"), help=DEVICE_HELP)
 @click.option(
     "--overwrite",
     is_flag=True,
     help="Replace features made with other settings (and the later stages' files in OUT).",
 )
-@click.option("--quiet", is_flag=True)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
 @friendly_errors
 def extract(images, out, features, max_keypoints, resize_max, device, overwrite, quiet):
     """Extract local features of IMAGES into OUT/features.h5 only (resumes a stopped run)."""
@@ -194,7 +262,10 @@ def extract(images, out, features, max_keypoints, resize_max, device, overwrite,
         ),
     )
     path, names, skipped = extract_into(images, out, config, overwrite, progress=not quiet)
-    click.echo(f"{len(names)} images in {path}" + (f", {len(skipped)} skipped" if skipped else ""))
+    click.echo(
+        f"{plural(len(names), 'image')} in {path}"
+        + (f", {len(skipped)} skipped" if skipped else "")
+    )
 
 
 @main.command()
@@ -223,18 +294,23 @@ def evaluate(model, gt, as_json):
 
 @main.command()
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--images", "num_images", type=click.IntRange(min=1), default=20, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--images", "num_images", type=click.IntRange(min=1), default=20, help="Number of views."
+)
+@click.option("--seed", type=int, default=0, help="Seed of the scene and the cameras.")
 @click.option(
     "--preset",
     type=click.Choice(["easy", "occluded", "repetitive"]),
     default="easy",
-    show_default=True,
+    help="easy: a few boxes in a room; occluded: many boxes and pillars; repetitive: identical "
+    "objects sharing one texture.",
 )
 @click.option(
-    "--textures", type=click.Path(path_type=Path), help="Folder of photos to texture with."
+    "--textures",
+    type=click.Path(path_type=Path),
+    help="Folder of photos to texture with [default: procedural textures].",
 )
-@click.option("--size", default="640x480", show_default=True, help="WIDTHxHEIGHT")
+@click.option("--size", default="640x480", help="Image size, WIDTHxHEIGHT.")
 @click.option(
     "--spacing",
     type=click.FloatRange(min=0, max=120, min_open=True),
@@ -260,13 +336,25 @@ def synth(out, num_images, seed, preset, textures, size, spacing):
         size=(width, height),
         spacing=spacing,
     )
-    click.echo(f"{num_images} images in {out / 'images'}, ground truth in {out / 'gt'}")
+    click.echo(f"{plural(num_images, 'image')} in {out / 'images'}, ground truth in {out / 'gt'}")
 
 
 @main.command()
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--min-overlap", type=float, default=None, help="Pairs above this are matched.")
-@click.option("--top-k", type=int, default=None, help="Neighbours of each image checked.")
+@click.option(
+    "--min-overlap",
+    type=float,
+    default=None,
+    help="Pairs outside the shortlist sharing at least this overlap are matched too "
+    f"[default: what OUT recorded, else {config_value('pairs.min_overlap')}].",
+)
+@click.option(
+    "--top-k",
+    type=int,
+    default=None,
+    help="Most similar images (VLAD) of each image checked, above 30 images "
+    f"[default: what OUT recorded, else {config_value('pairs.top_k')}].",
+)
 @click.option(
     "--overwrite",
     is_flag=True,
@@ -285,7 +373,7 @@ def overlap(out, min_overlap, top_k, overwrite):
     load_config(None, flags)  # their ranges, before anything else
     pairs = overlap_into(out, flags.get("pairs"), overwrite)
     n = len((out / "images.txt").read_text(encoding="utf-8").splitlines())
-    click.echo(f"{len(pairs)} pairs of {n} images in {out / 'pairs.txt'}")
+    click.echo(f"{plural(len(pairs), 'pair')} of {plural(n, 'image')} in {out / 'pairs.txt'}")
 
 
 @main.command()
@@ -300,44 +388,57 @@ def overlap(out, min_overlap, top_k, overwrite):
     "--names",
     "names_path",
     type=click.Path(path_type=Path),
-    help="Image names, one a line, in the matrix's row order (default 0..N-1).",
+    help="Image names, one a line, in the matrix's row order [default: 0..N-1].",
 )
-@click.option("--theta-min", type=float, default=0.3, show_default=True)
-@click.option("--theta-max", type=float, default=0.7, show_default=True)
-@click.option("--max-size", type=int, default=4, show_default=True)
+@click.option(
+    "--theta-min",
+    type=float,
+    default=config_value("grouping.theta_min"),
+    help="A candidate joins a group with a score above this...",
+)
+@click.option(
+    "--theta-max",
+    type=float,
+    default=config_value("grouping.theta_max"),
+    help="... and below this.",
+)
+@click.option(
+    "--max-size",
+    type=int,
+    default=config_value("grouping.max_size"),
+    help="Most images in a group.",
+)
 @click.option(
     "--min-overlap",
     type=float,
-    default=0.1,
-    show_default=True,
+    default=config_value("pairs.min_overlap"),
     help="Pairs with overlap above this are edges of the graph.",
 )
 @click.option(
     "--score-norm",
     type=click.Choice(["group", "degree"]),
-    default="group",
-    show_default=True,
-    help="degree: the paper as printed; group: see the README.",
+    default=config_value("grouping.score_norm"),
+    help="degree: the paper as printed; group: the mean overlap with the members a candidate "
+    "sees (docs/pipeline.md).",
 )
 @click.option(
     "--require-covisible/--any-covisible",
-    default=True,
-    show_default=True,
+    default=config_value("grouping.require_covisible"),
     help="A candidate needs an edge to every member (Algorithm 1), or to one.",
 )
 @click.option(
     "--symmetrize",
     type=click.Choice(["error", "mean", "max"]),
     default="error",
-    show_default=True,
-    help="What to do with an asymmetric matrix.",
+    help="An asymmetric matrix: error (a slight asymmetry is averaged, with a warning), mean: "
+    "(O + O.T) / 2, max: max(O, O.T).",
 )
 @click.option(
     "-o",
     "--output",
     type=click.Path(path_type=Path),
     default=Path("groups.json"),
-    show_default=True,
+    help="The groups file to write.",
 )
 @click.option(
     "--overwrite",
@@ -391,8 +492,12 @@ def group(
     help="Training configuration, e.g. configs/train_comatcher.yaml.",
 )
 @click.option("--restart", is_flag=True, help="Ignore an existing checkpoint and start over.")
-@click.option("--steps", type=int, help="Stop after this many steps in total (resumable).")
-@click.option("--quiet", is_flag=True)
+@click.option(
+    "--steps",
+    type=int,
+    help="Stop after this many steps in total (resumable) [default: the configuration's steps].",
+)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
 @friendly_errors
 def train(config_path, restart, steps, quiet):
     """Train CoMatcher's multi-view modules (resumes from its last checkpoint)."""

@@ -10,10 +10,15 @@ from pathlib import Path
 
 import click
 
+from groupmatch.text import plural
+
 from .common import friendly_errors
 
 PATH = click.Path(path_type=Path)
-IMAGES_HELP = "The photo folder given to reconstruct (default: the one OUT records)."
+IMAGES = "The photo folder given to reconstruct"
+IMAGES_DEFAULT = "[default: the one OUT records]"
+IMAGES_HELP = f"{IMAGES} {IMAGES_DEFAULT}."
+MODEL_HELP = "Which model of OUT/sparse/ (0: the largest)."
 
 
 @click.command()
@@ -26,8 +31,10 @@ IMAGES_HELP = "The photo folder given to reconstruct (default: the one OUT recor
     help="colmap-text: a model folder; ply: coloured points; nerfstudio: transforms.json folder.",
 )
 @click.option("-o", "--output", required=True, type=PATH, help="Folder (or .ply file) to write.")
-@click.option("--model", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--images", "image_dir", type=PATH, help=IMAGES_HELP + " nerfstudio only.")
+@click.option("--model", type=click.IntRange(min=0), default=0, help=MODEL_HELP)
+@click.option(
+    "--images", "image_dir", type=PATH, help=f"{IMAGES}, nerfstudio only {IMAGES_DEFAULT}."
+)
 @click.option("--overwrite", is_flag=True, help="Replace existing output files.")
 @friendly_errors
 def export(out, fmt, output, model, image_dir, overwrite):
@@ -61,10 +68,12 @@ def _save(image, output: Path) -> None:
 @click.argument("out", type=PATH)
 @click.argument("name0")
 @click.argument("name1")
-@click.option("-o", "--output", type=PATH, default=Path("matches.png"), show_default=True)
+@click.option("-o", "--output", type=PATH, default=Path("matches.png"), help="PNG to write.")
 @click.option("--images", "image_dir", type=PATH, help=IMAGES_HELP)
-@click.option("--seed", type=int, default=0, show_default=True, help="F-RANSAC seed (no DB).")
-@click.option("--max-width", type=click.IntRange(min=200), default=1600, show_default=True)
+@click.option("--seed", type=int, default=0, help="F-RANSAC seed (no DB).")
+@click.option(
+    "--max-width", type=click.IntRange(min=200), default=1600, help="Width of the picture, at most."
+)
 @click.option("--color", is_flag=True, help="Draw the photos in colour (default grey).")
 @friendly_errors
 def viz_matches(out, name0, name1, output, image_dir, seed, max_width, color):
@@ -75,14 +84,22 @@ def viz_matches(out, name0, name1, output, image_dir, seed, max_width, color):
     fig, stats = matches_figure(
         out, name0, name1, image_dir, seed=seed, max_width=max_width, gray=not color
     )
-    click.echo(f"{stats['matches']} matches, {stats['inliers']} inliers ({stats['source']})")
+    click.echo(
+        f"{plural(stats['matches'], 'match', 'matches')}, "
+        f"{plural(stats['inliers'], 'inlier')} ({stats['source']})"
+    )
     _save(fig, output)
 
 
 @viz.command("groups")
 @click.argument("out", type=PATH)
-@click.option("-o", "--output", type=PATH, default=Path("groups.png"), show_default=True)
-@click.option("--size", type=click.IntRange(min=100), default=560, show_default=True)
+@click.option("-o", "--output", type=PATH, default=Path("groups.png"), help="PNG to write.")
+@click.option(
+    "--size",
+    type=click.IntRange(min=100),
+    default=560,
+    help="Side of the matrix and of the graph, in pixels.",
+)
 @friendly_errors
 def viz_groups(out, output, size):
     """The overlap matrix in group order beside the co-visibility graph."""
@@ -90,23 +107,25 @@ def viz_groups(out, output, size):
 
     _check_output(output)
     fig, stats = groups_figure(out, size)
-    click.echo(f"{stats['images']} images, {stats['groups']} groups, {stats['edges']} edges")
+    click.echo(
+        f"{plural(stats['images'], 'image')}, {plural(stats['groups'], 'group')}, "
+        f"{plural(stats['edges'], 'edge')}"
+    )
     _save(fig, output)
 
 
 @viz.command("tracks")
 @click.argument("out", type=PATH)
 @click.argument("name")
-@click.option("-o", "--output", type=PATH, default=Path("tracks.png"), show_default=True)
+@click.option("-o", "--output", type=PATH, default=Path("tracks.png"), help="PNG to write.")
 @click.option("--images", "image_dir", type=PATH, help=IMAGES_HELP)
 @click.option(
     "--source",
     type=click.Choice(["auto", "model", "group"]),
     default="auto",
-    show_default=True,
     help="model: 3D points of sparse/MODEL; group: intra-group tracks of tracks.h5.",
 )
-@click.option("--model", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--model", type=click.IntRange(min=0), default=0, help=MODEL_HELP)
 @friendly_errors
 def viz_tracks(out, name, output, image_dir, source, model):
     """NAME's keypoints coloured by the number of images of their track."""
@@ -115,7 +134,7 @@ def viz_tracks(out, name, output, image_dir, source, model):
     _check_output(output)
     fig, stats = tracks_figure(out, name, image_dir, source=source, model=model)
     click.echo(
-        f"{stats['tracked']} of {stats['keypoints']} keypoints in tracks, "
+        f"{stats['tracked']} of {plural(stats['keypoints'], 'keypoint')} in tracks, "
         f"mean length {stats['mean_length']:.2f}"
     )
     _save(fig, output)

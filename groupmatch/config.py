@@ -17,11 +17,14 @@ import yaml
 
 from .errors import GroupmatchError
 
+# Each extractor's keypoints per image when features.max_keypoints is None (its default_conf).
+DEFAULT_MAX_KEYPOINTS = {"disk": 2048, "sift": 8192}
+
 
 @dataclass
 class FeaturesConfig:
     type: str = "disk"  # disk | sift
-    max_keypoints: int | None = None  # None: the extractor's default, DISK 2048, SIFT 8192
+    max_keypoints: int | None = None  # None: the extractor's default, DEFAULT_MAX_KEYPOINTS
     resize_max: int = 1600
 
 

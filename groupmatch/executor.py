@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from .errors import GroupmatchError
+from .text import plural
 
 logger = logging.getLogger("groupmatch")
 
@@ -104,7 +105,7 @@ class RayExecutor(_Executor):
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.max_in_flight = 2 * max(cpus, 1)
         self._task = ray.remote(num_cpus=1)(_run_on_worker)
-        logger.info("ray: %d CPUs", cpus)
+        logger.info("ray: %s", plural(cpus, "CPU"))
 
     def map(self, fn: Callable, items: Iterable, setup: Callable[[], Any]) -> Iterator:
         key = uuid.uuid4().hex

@@ -43,7 +43,6 @@ import json
 import logging
 import math
 import os
-import warnings
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -52,6 +51,7 @@ import networkx as nx
 import numpy as np
 
 from .errors import GroupmatchError
+from .text import plural
 
 logger = logging.getLogger(__name__)
 
@@ -134,10 +134,11 @@ def validate_overlap(
                 f"{asym:.3g} > {atol:g}): symmetrise it, e.g. (O + O.T) / 2"
             )
         if asym > _NOISE:
-            warnings.warn(
-                f"{source}: the overlap matrix is slightly asymmetric (max diff {asym:.3g}); "
-                "using (O + O.T) / 2",
-                stacklevel=2,
+            logger.warning(
+                "%s: the overlap matrix is slightly asymmetric (max diff %.3g); using "
+                "(O + O.T) / 2",
+                source,
+                asym,
             )
     return (arr + arr.T) / 2
 
@@ -268,7 +269,10 @@ def summarize_groups(groups: Sequence[Sequence]) -> str:
     sizes = Counter(len(g) for g in groups)
     hist = " ".join(f"{size}:{sizes[size]}" for size in sorted(sizes))
     n_images = sum(len(g) for g in groups)
-    return f"{len(groups)} groups of {n_images} images; sizes (size:count) {hist or '-'}"
+    return (
+        f"{plural(len(groups), 'group')} of {plural(n_images, 'image')}; "
+        f"sizes (size:count) {hist or '-'}"
+    )
 
 
 def write_groups(path: Path | str, groups: Sequence[Sequence[str]], params: dict) -> Path:
@@ -373,5 +377,4 @@ def run(
     if names is None:
         names = [str(i) for i in range(overlap.shape[0])]
     groups = group_images(overlap, **params)
-    logger.info("grouping: %s", summarize_groups(groups))
     return write_groups(output_path, [[names[i] for i in g] for g in groups], params)

@@ -86,6 +86,8 @@ def first_image_size(image_dir: Path | str, names: list[str]) -> tuple[int, int]
         except GroupmatchError:
             continue
         return image.shape[1], image.shape[0]
+    if len(names) == 1:
+        raise GroupmatchError(f"the image in {image_dir} cannot be read")
     raise GroupmatchError(f"none of the {len(names)} images in {image_dir} can be read")
 
 

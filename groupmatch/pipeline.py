@@ -29,6 +29,7 @@ from .mapping import MAPPERS, finite_or_none, model_stats
 from .mapping import reconstruct as reconstruct_models
 from .matching import FeatureCache, match_pairs
 from .stages import StageRecords, names_digest, stage_settings
+from .text import plural
 
 logger = logging.getLogger("groupmatch")
 
@@ -523,7 +524,7 @@ def _run_stages(
                 seed=config.seed,
                 max_error=config.verification.max_error,
             )
-            logger.info("verified %d of %d pairs", stats["verified"], stats["pairs"])
+            logger.info("verified %d of %s", stats["verified"], plural(stats["pairs"], "pair"))
 
     with stage("mapping"):
         models = reconstruct_models(
@@ -552,8 +553,8 @@ def _run_stages(
     write_report(out_dir, image_dir)
     if not models:
         raise GroupmatchError(
-            f"no model could be built from the {len(names)} images of {image_dir}: too few "
-            "verified pairs; check that the photos overlap (see OUT/report.html)",
+            f"no model could be built from the {plural(len(names), 'image')} of {image_dir}: "
+            "too few verified pairs; check that the photos overlap (see OUT/report.html)",
             exit_code=1,
         )
     if len(models) > 1:

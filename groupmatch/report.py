@@ -19,6 +19,7 @@ import pycolmap
 from . import viz
 from .errors import GroupmatchError
 from .export import image_dir_of
+from .text import plural
 
 logger = logging.getLogger("groupmatch")
 
@@ -139,7 +140,10 @@ def _pictures(out_dir: Path, image_dir: Path | None, max_pairs: int):
 
         def groups():
             fig, st = viz.groups_figure(out_dir)
-            return fig, f"{st['images']} images, {st['groups']} groups, {st['edges']} pairs"
+            return fig, (
+                f"{plural(st['images'], 'image')}, {plural(st['groups'], 'group')}, "
+                f"{plural(st['edges'], 'pair')}"
+            )
 
         yield "Groups and co-visibility", "groups.png", groups
     if image_dir is None:
@@ -148,7 +152,10 @@ def _pictures(out_dir: Path, image_dir: Path | None, max_pairs: int):
 
         def matches(a=a, b=b):
             fig, st = viz.matches_figure(out_dir, a, b, image_dir)
-            return fig, f"{a} - {b}: {st['matches']} matches, {st['inliers']} inliers"
+            return fig, (
+                f"{a} - {b}: {plural(st['matches'], 'match', 'matches')}, "
+                f"{plural(st['inliers'], 'inlier')}"
+            )
 
         yield "Matches", f"matches_{k}.png", matches
     name = _best_image(out_dir)
@@ -156,7 +163,9 @@ def _pictures(out_dir: Path, image_dir: Path | None, max_pairs: int):
 
         def tracks():
             fig, st = viz.tracks_figure(out_dir, name, image_dir, source="model")
-            return fig, f"{name}: {st['tracked']} of {st['keypoints']} keypoints in 3D points"
+            return fig, (
+                f"{name}: {st['tracked']} of {plural(st['keypoints'], 'keypoint')} in 3D points"
+            )
 
         yield "Tracks", "tracks.png", tracks
 

@@ -37,6 +37,7 @@ from scipy.sparse import csr_matrix
 
 from .executor import LocalExecutor, identity
 from .io import list_feature_names, read_features, write_pairs
+from .text import plural
 from .tracks import build_tracks, track_covisibility
 
 default_conf = {
@@ -427,7 +428,7 @@ def given_overlap(overlap_path: Path, names_path: Path | None, names: list[str])
         if len(overlap) != len(names):
             raise GroupmatchError(
                 f"{overlap_path}: a {len(overlap)}x{len(overlap)} overlap matrix for "
-                f"{len(names)} images: pass --names with its rows' image names"
+                f"{plural(len(names), 'image')}: pass --names with its rows' image names"
             )
         given = names
     missing, extra = sorted(set(names) - set(given)), sorted(set(given) - set(names))

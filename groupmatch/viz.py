@@ -20,6 +20,7 @@ from .export import image_dir_of, load_model
 from .grouping import build_graph, read_groups, read_names, summarize_groups, validate_overlap
 from .images import read_image
 from .io import atomic_write, list_feature_names, read_features, read_matches
+from .text import plural
 from .tracks import list_track_groups, read_tracks
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -227,7 +228,8 @@ def matches_figure(
     images = image_dir_of(out_dir, image_dir)
     n, k = len(matches), int(inliers.sum())
     title = [
-        f"{name0} - {name1}: {n} matches, {k} inliers ({100 * k / max(n, 1):.1f}%)",
+        f"{name0} - {name1}: {plural(n, 'match', 'matches')}, {plural(k, 'inlier')} "
+        f"({100 * k / max(n, 1):.1f}%)",
         f"inliers: {source}",
     ]
     pics = [read_image(images / n, grayscale=gray) for n in (name0, name1)]
@@ -364,8 +366,8 @@ def groups_figure(out_dir: Path | str, size: int = 560) -> tuple[np.ndarray, dic
     n_edges = build_graph(sym, min_overlap).number_of_edges()
     summary = summarize_groups([[names[i] for i in g] for g in groups]) if groups else "no groups"
     title = [
-        f"{len(names)} images: {summary}",
-        f"left: overlap O[i, j] in group order; right: {n_edges} pairs with overlap > "
+        f"{plural(len(names), 'image')}: {summary}",
+        f"left: overlap O[i, j] in group order; right: {plural(n_edges, 'pair')} with overlap > "
         f"{min_overlap:g}, node = image index",
     ]
     legend, _ = colorbar(w, cv2.COLORMAP_MAGMA, "0", "1", "overlap")
@@ -483,7 +485,7 @@ def tracks_figure(
     tracked = lengths[lengths >= 2]
     mean = float(tracked.mean()) if len(tracked) else 0.0
     title = [
-        f"{name}: {len(kpts)} keypoints, {len(tracked)} in {what}",
+        f"{name}: {plural(len(kpts), 'keypoint')}, {len(tracked)} in {what}",
         f"mean track length {mean:.2f} images",
     ]
     top = max(3, int(lengths.max()) if len(lengths) else 3)

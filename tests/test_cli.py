@@ -405,3 +405,45 @@ def test_reconstruct_names_without_overlap(tmp_path, sample_fountain):
     assert (
         _last_line(result) == "error: --names lists the rows of --overlap: pass --overlap O.npy too"
     )
+
+
+def test_group_prints_its_result_once_in_the_singular(tmp_path):
+    """One image: "1 group of 1 image", on stdout only (not logged to stderr as well)."""
+    np.save(tmp_path / "o.npy", np.zeros((1, 1)))
+    out = tmp_path / "g.json"
+    result = run("group", "--overlap", tmp_path / "o.npy", "-o", out)
+    assert result.exit_code == 0, result.output
+    assert result.stdout == f"1 group of 1 image; sizes (size:count) 1:1; written to {out}\n"
+    assert result.stderr == ""
+
+
+def test_group_slight_asymmetry_is_a_groupmatch_warning(tmp_path):
+    """A slightly asymmetric matrix: one ``groupmatch: warning:`` line on stderr, no Python
+    UserWarning with its source line."""
+    import warnings
+
+    o = tmp_path / "o.npy"
+    np.save(o, np.array([[0, 0.5], [0.5005, 0]]))
+    out = tmp_path / "g.json"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a warnings.warn would fail the command
+        result = run("group", "--overlap", o, "-o", out)
+    assert result.exit_code == 0, result.output
+    assert result.stderr == (
+        f"groupmatch: warning: {o}: the overlap matrix is slightly asymmetric (max diff 0.0005); "
+        "using (O + O.T) / 2\n"
+    )
+    assert "UserWarning" not in result.output
+    assert result.stdout == f"1 group of 2 images; sizes (size:count) 2:1; written to {out}\n"
+
+
+def test_counted_words():
+    from groupmatch.text import of_total, plural
+
+    assert plural(0, "image") == "0 images"
+    assert plural(1, "image") == "1 image"
+    assert plural(2, "pair") == "2 pairs"
+    assert plural(1, "match", "matches") == "1 match"
+    assert plural(3, "match", "matches") == "3 matches"
+    assert of_total(1, 1, "image") == "1/1 image"
+    assert of_total(1, 2, "image") == "1/2 images"

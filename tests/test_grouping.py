@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import re
+import warnings
 from collections import Counter
 
 import numpy as np
@@ -316,7 +318,7 @@ def test_validate_overlap_errors(overlap, message):
     assert "\n" not in str(info.value) and info.value.exit_code == 2
 
 
-def test_validate_overlap_names_and_symmetrize():
+def test_validate_overlap_names_and_symmetrize(caplog, monkeypatch):
     o = np.array([[7.0, 0.5], [0.5, np.nan]])  # the diagonal is ignored, whatever it holds
     out = validate_overlap(o, ["a", "b"], "o.npy")
     np.testing.assert_array_equal(out, [[0, 0.5], [0.5, 0]])
@@ -326,9 +328,18 @@ def test_validate_overlap_names_and_symmetrize():
         validate_overlap(o, ["a", "a"], "o.npy")
     # Small asymmetry: a warning and the mean.
     o = np.array([[0, 0.5], [0.5005, 0]])
-    with pytest.warns(UserWarning, match="slightly asymmetric"):
-        out = validate_overlap(o, source="o.npy")
+    # through the tool's logger, not Python's warnings (the CLI's handler stops propagation)
+    monkeypatch.setattr(logging.getLogger("groupmatch"), "propagate", True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with caplog.at_level(logging.WARNING, logger="groupmatch"):
+            out = validate_overlap(o, source="o.npy")
     np.testing.assert_allclose(out, [[0, 0.50025], [0.50025, 0]])
+    [record] = [r for r in caplog.records if "slightly asymmetric" in r.getMessage()]
+    assert record.levelno == logging.WARNING and record.name.startswith("groupmatch")
+    assert record.getMessage() == (
+        "o.npy: the overlap matrix is slightly asymmetric (max diff 0.0005); using (O + O.T) / 2"
+    )
     # Asymmetric by nature: explicit modes.
     o = np.array([[0, 0.2], [0.6, 0]])
     np.testing.assert_allclose(validate_overlap(o, symmetrize="mean"), [[0, 0.4], [0.4, 0]])
@@ -374,6 +385,9 @@ def test_summarize_groups():
         "4 groups of 8 images; sizes (size:count) 1:1 2:2 3:1"
     )
     assert summarize_groups([]) == "0 groups of 0 images; sizes (size:count) -"
+    assert summarize_groups([["a"]]) == "1 group of 1 image; sizes (size:count) 1:1"
+    assert summarize_groups([["a", "b"]]) == "1 group of 2 images; sizes (size:count) 2:1"
+    assert summarize_groups([["a"], ["b"]]) == "2 groups of 2 images; sizes (size:count) 1:2"
 
 
 def test_run_writes_groups_json(tmp_path):

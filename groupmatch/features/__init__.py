@@ -18,6 +18,7 @@ from ..errors import GroupmatchError
 from ..executor import LocalExecutor
 from ..images import decode_image, find_duplicates, list_images, read_image_bytes, resize_max
 from ..io import atomic_h5, list_feature_names, write_features
+from ..text import plural
 
 logger = logging.getLogger("groupmatch")
 
@@ -133,7 +134,9 @@ def extract(
         bar.close()
     if skipped:
         logger.warning(
-            "skipped %d unreadable image(s): %s", len(skipped), "; ".join(r for _, r in skipped)
+            "skipped %s: %s",
+            plural(len(skipped), "unreadable image"),
+            "; ".join(r for _, r in skipped),
         )
     stored = set(list_feature_names(features_path))
     return features_path, [n for n in names if n in stored], sorted(skipped)

@@ -5,9 +5,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..config import DEFAULT_MAX_KEYPOINTS
 from ..models.weights import load_state_dict, scm_weight_path, select_device
 
-default_conf = {"max_keypoints": 2048, "resize_max": 1600, "nms_window": 5, "weights": None}
+default_conf = {
+    "max_keypoints": DEFAULT_MAX_KEYPOINTS["disk"],
+    "resize_max": 1600,
+    "nms_window": 5,
+    "weights": None,
+}
 
 
 def load_disk(weights: str | None = None):

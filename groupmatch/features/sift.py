@@ -5,7 +5,13 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-default_conf = {"max_keypoints": 8192, "resize_max": 1600, "contrast_threshold": 0.02}
+from ..config import DEFAULT_MAX_KEYPOINTS
+
+default_conf = {
+    "max_keypoints": DEFAULT_MAX_KEYPOINTS["sift"],
+    "resize_max": 1600,
+    "contrast_threshold": 0.02,
+}
 
 
 class SIFT:
