@@ -14,7 +14,7 @@ DATASETS = ROOT.parent / "shared" / "datasets"
 def one_thread():
     """Torch on one thread for a module's tests. The test machines' cores are shared, and
     oversubscribed threads make torch many times slower. One thread also makes LightGlue's scores
-    the same in every process (README, Reliability)."""
+    the same in every process (docs/reliability.md)."""
     import torch
 
     threads = torch.get_num_threads()

@@ -91,7 +91,7 @@ def _md5(path) -> str:
 @pytest.mark.slow
 def test_reconstruction_on_ray_writes_the_same_files(ray_instance, scene, tmp_path, one_thread):
     # Ray gives each task one CPU (one thread); with several threads the matchers' scores can
-    # differ in their last digits between processes (README, Reliability), so the local run
+    # differ in their last digits between processes (docs/reliability.md), so the local run
     # uses one thread too and the files must be byte-identical.
     from groupmatch.pipeline import reconstruct
 

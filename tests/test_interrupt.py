@@ -97,7 +97,7 @@ def reference(small_scene, tmp_path_factory):
 @pytest.fixture(scope="module")
 def reference_one_thread(small_scene, tmp_path_factory):
     # One thread: with several, the matchers' scores can differ in their last digits between
-    # processes (about one in 16 here; README, Reliability), which a byte comparison would see.
+    # processes (about one in 16 here; docs/reliability.md), which a byte comparison would see.
     out = tmp_path_factory.mktemp("reference1") / "out"
     run_to_end(small_scene, out, threads=1)
     return out
