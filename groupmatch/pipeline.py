@@ -314,9 +314,10 @@ def matched_by(summary: dict) -> str:
     (LightGlue), 40 in 10 CoMatcher passes, 0 pairwise'."""
     if "passes" not in summary:
         return "pairwise"
+    passes = plural(summary["passes"], "CoMatcher pass", "CoMatcher passes")
     return (
-        f"{summary['intra_pairs']} inside {summary['groups']} groups, "
-        f"{summary['pass_pairs']} in {summary['passes']} CoMatcher passes, "
+        f"{summary['intra_pairs']} inside {plural(summary['groups'], 'group')}, "
+        f"{summary['pass_pairs']} in {passes}, "
         f"{summary['pairwise_pairs']} pairwise"
     )
 

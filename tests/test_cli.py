@@ -447,3 +447,12 @@ def test_counted_words():
     assert plural(3, "match", "matches") == "3 matches"
     assert of_total(1, 1, "image") == "1/1 image"
     assert of_total(1, 2, "image") == "1/2 images"
+
+
+def test_reconstruct_line_counts_in_the_singular():
+    from groupmatch.pipeline import matched_by
+
+    summary = {"passes": 1, "intra_pairs": 3, "groups": 1, "pass_pairs": 2, "pairwise_pairs": 0}
+    assert matched_by(summary) == "3 inside 1 group, 2 in 1 CoMatcher pass, 0 pairwise"
+    summary.update(passes=2, groups=3)
+    assert matched_by(summary) == "3 inside 3 groups, 2 in 2 CoMatcher passes, 0 pairwise"

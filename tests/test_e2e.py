@@ -10,6 +10,7 @@ from groupmatch_cli.main import main
 from scipy.stats import spearmanr
 
 from groupmatch.evaluate import model_covisibility
+from groupmatch.text import plural
 
 pytestmark = pytest.mark.slow
 
@@ -86,7 +87,8 @@ def test_fountain_sample_runs_groupwise(sample_fountain, tmp_path):
     )
     summary = json.loads((out / "summary.json").read_text())
     assert_groupwise_ran(summary, out)
-    assert f"{summary['pass_pairs']} in {summary['passes']} CoMatcher passes" in result.output
+    passes = plural(summary["passes"], "CoMatcher pass", "CoMatcher passes")
+    assert f"{summary['pass_pairs']} in {passes}" in result.output
     metrics = evaluate(out / "sparse" / "0", sample_fountain / "gt")
     assert metrics["registered"] == 11
     assert metrics["rot_err_median_deg"] < 0.3

@@ -318,7 +318,7 @@ def test_validate_overlap_errors(overlap, message):
     assert "\n" not in str(info.value) and info.value.exit_code == 2
 
 
-def test_validate_overlap_names_and_symmetrize(caplog, monkeypatch):
+def test_validate_overlap_names_and_symmetrize():
     o = np.array([[7.0, 0.5], [0.5, np.nan]])  # the diagonal is ignored, whatever it holds
     out = validate_overlap(o, ["a", "b"], "o.npy")
     np.testing.assert_array_equal(out, [[0, 0.5], [0.5, 0]])
@@ -328,14 +328,19 @@ def test_validate_overlap_names_and_symmetrize(caplog, monkeypatch):
         validate_overlap(o, ["a", "a"], "o.npy")
     # Small asymmetry: a warning and the mean.
     o = np.array([[0, 0.5], [0.5005, 0]])
-    # through the tool's logger, not Python's warnings (the CLI's handler stops propagation)
-    monkeypatch.setattr(logging.getLogger("groupmatch"), "propagate", True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        with caplog.at_level(logging.WARNING, logger="groupmatch"):
+    # through the tool's logger ("groupmatch"), not Python's warnings
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logging.getLogger("groupmatch").addHandler(handler)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
             out = validate_overlap(o, source="o.npy")
+    finally:
+        logging.getLogger("groupmatch").removeHandler(handler)
     np.testing.assert_allclose(out, [[0, 0.50025], [0.50025, 0]])
-    [record] = [r for r in caplog.records if "slightly asymmetric" in r.getMessage()]
+    [record] = records
     assert record.levelno == logging.WARNING and record.name.startswith("groupmatch")
     assert record.getMessage() == (
         "o.npy: the overlap matrix is slightly asymmetric (max diff 0.0005); using (O + O.T) / 2"
