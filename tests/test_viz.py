@@ -183,7 +183,7 @@ def test_groups_figure(run):
     groups = json.loads((out / "groups.json").read_text())["groups"]
     assert stats["images"] == 8 and stats["groups"] == len(groups)
     overlap = np.load(out / "overlap.npy")
-    sym = (overlap + overlap.T) / 2
+    sym = (overlap.astype(np.float64) + overlap.T) / 2  # in float64, as the figure reads it
     assert stats["edges"] == int((np.triu(sym, 1) > 0.1).sum())
     assert fig.shape[1] == 2 * (300 // 8 * 8 + 10) + 20
 
