@@ -42,7 +42,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -51,6 +50,7 @@ import networkx as nx
 import numpy as np
 
 from .errors import GroupmatchError
+from .io import atomic_write
 from .text import plural
 
 logger = logging.getLogger(__name__)
@@ -279,9 +279,7 @@ def write_groups(path: Path | str, groups: Sequence[Sequence[str]], params: dict
     """Write ``groups.json``: ``{"params": {...}, "groups": [[name, ...], ...]}``, atomically."""
     path = Path(path)
     data = {"params": dict(params), "groups": [[str(name) for name in g] for g in groups]}
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(data, indent=1) + "\n")
     return path
 
 

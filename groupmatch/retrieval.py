@@ -36,7 +36,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 
 from .executor import LocalExecutor, identity
-from .io import list_feature_names, read_features, write_pairs
+from .io import atomic_write, list_feature_names, read_features, write_pairs
 from .text import plural
 from .tracks import build_tracks, track_covisibility
 
@@ -409,12 +409,6 @@ def _outputs_current(paths: dict[str, Path], stamp: dict) -> bool:
     return shape == (n, n) and paths["images"].read_text().splitlines() == stamp["names"]
 
 
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def given_overlap(overlap_path: Path, names_path: Path | None, names: list[str]) -> np.ndarray:
     """A user's co-visibility (``.npy``, validated as ``groupmatch group --overlap`` does) in
     the row order ``names``. ``names_path`` lists its rows' image names, one a line (default:
@@ -440,7 +434,8 @@ def given_overlap(overlap_path: Path, names_path: Path | None, names: list[str])
             f"{names_path}: the overlap's image names do not match the run's images ({what}): "
             "give one name per image, as OUT/images.txt lists them"
         )
-    order = [given.index(n) for n in names] if given != names else list(range(len(names)))
+    row = {name: i for i, name in enumerate(given)}
+    order = [row[n] for n in names]
     out = overlap[np.ix_(order, order)].astype(np.float32)
     np.fill_diagonal(out, 1.0)
     return out
@@ -504,7 +499,7 @@ def run(
     tmp = paths["overlap"].with_name("overlap.tmp.npy")
     np.save(tmp, overlap)
     os.replace(tmp, paths["overlap"])
-    _write_text(paths["images"], "".join(f"{n}\n" for n in names))
+    atomic_write(paths["images"], "".join(f"{n}\n" for n in names))
     write_pairs(paths["pairs"], pairs_to_match(overlap, names, candidates, conf["min_overlap"]))
-    _write_text(paths["stamp"], json.dumps(stamp, indent=1))
+    atomic_write(paths["stamp"], json.dumps(stamp, indent=1))
     return paths

@@ -380,27 +380,18 @@ def test_run_with_a_given_overlap(tmp_path):
     np.save(tmp_path / "mine.npy", mine)
     (tmp_path / "names.txt").write_text("\n".join(reversed(names)) + "\n")
     out = tmp_path / "out"
-    paths = retrieval.run(
-        features, out, overlap_path=tmp_path / "mine.npy", names_path=tmp_path / "names.txt"
-    )
+
+    def run(conf=None):
+        mine, names_file = tmp_path / "mine.npy", tmp_path / "names.txt"
+        return retrieval.run(features, out, conf, overlap_path=mine, names_path=names_file)
+
+    paths = run()
     np.testing.assert_array_equal(np.load(paths["overlap"]), mine[::-1, ::-1])
     assert read_pairs(paths["pairs"]) == retrieval.exhaustive_pairs(names)  # 4 images: all
     # above exhaustive_below, the pairs are the user's co-visible ones
-    paths = retrieval.run(
-        features,
-        out,
-        {"exhaustive_below": 2},
-        overlap_path=tmp_path / "mine.npy",
-        names_path=tmp_path / "names.txt",
-    )
+    paths = run({"exhaustive_below": 2})
     assert read_pairs(paths["pairs"]) == [("img0.png", "img3.png"), ("img2.png", "img3.png")]
     # another file: redone
     np.save(tmp_path / "mine.npy", np.eye(4))
-    paths = retrieval.run(
-        features,
-        out,
-        {"exhaustive_below": 2},
-        overlap_path=tmp_path / "mine.npy",
-        names_path=tmp_path / "names.txt",
-    )
+    paths = run({"exhaustive_below": 2})
     assert read_pairs(paths["pairs"]) == []
