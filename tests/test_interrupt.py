@@ -74,6 +74,15 @@ def model_signature(path: Path) -> tuple[int, int, dict[str, np.ndarray]]:
     return rec.num_reg_images(), rec.num_points3D(), poses
 
 
+def assert_same_model(out, reference) -> None:
+    """OUT's model has the reference's images, points and poses (to 1e-6)."""
+    registered, points, poses = model_signature(out / "sparse" / "0")
+    ref_registered, ref_points, ref_poses = model_signature(reference / "sparse" / "0")
+    assert (registered, points) == (ref_registered, ref_points)
+    for name, pose in ref_poses.items():
+        np.testing.assert_allclose(poses[name], pose, atol=1e-6)
+
+
 def md5(path: Path) -> str:
     return hashlib.md5(path.read_bytes()).hexdigest()
 
@@ -121,11 +130,7 @@ def test_killed_at_every_stage_then_resumed(small_scene, reference, tmp_path):
         assert leftover.name.endswith(".tmp")
     run_to_end(small_scene, out)  # ... which the rerun never trusts
     assert not list(out.glob("*.tmp"))
-    registered, points, poses = model_signature(out / "sparse" / "0")
-    ref_registered, ref_points, ref_poses = model_signature(reference / "sparse" / "0")
-    assert (registered, points) == (ref_registered, ref_points)
-    for name, pose in ref_poses.items():
-        np.testing.assert_allclose(poses[name], pose, atol=1e-6)
+    assert_same_model(out, reference)
     assert md5(out / "pairs.txt") == md5(reference / "pairs.txt")
 
 
@@ -177,11 +182,7 @@ def test_sigterm_stops_cleanly_and_resumes(small_scene, reference_one_thread, tm
     assert f"features: {done} of 10 images already in features.h5, extracting {10 - done}" in log
     run_to_end(small_scene, out, threads=1)
     assert not list(out.rglob("*.tmp"))
-    registered, points, poses = model_signature(out / "sparse" / "0")
-    ref_registered, ref_points, ref_poses = model_signature(reference_one_thread / "sparse" / "0")
-    assert (registered, points) == (ref_registered, ref_points)
-    for name, pose in ref_poses.items():
-        np.testing.assert_allclose(poses[name], pose, atol=1e-6)
+    assert_same_model(out, reference_one_thread)
     for name in ("matches.h5", "pairs.txt", "groups.json"):
         assert md5(out / name) == md5(reference_one_thread / name), name
 
