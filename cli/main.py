@@ -149,8 +149,9 @@ RESIZE_HELP = "Longest image side for feature extraction, in pixels."
 @click.option("--overwrite", is_flag=True, help="Replace groupmatch's files in OUT and start over.")
 @click.option(
     "--weights",
-    help="Another checkpoint: LightGlue's, or CoMatcher's multi-view blocks "
-    "[default: the shipped weights].",
+    help="Another checkpoint: LightGlue's, or CoMatcher's multi-view blocks, e.g. the trained "
+    "groupmatch/weights/comatcher_disk.pt [default: DISK-LightGlue; CoMatcher's blocks "
+    "untrained].",
 )
 @click.option("--quiet", is_flag=True, help="No progress bars, warnings and errors only.")
 @click.option("--verbose", is_flag=True, help="Debug messages too.")

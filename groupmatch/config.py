@@ -52,7 +52,7 @@ class MatcherConfig:
     type: str = "comatcher"  # comatcher | lightglue | nn
     ratio_test: float | None = None  # nn: Lowe's ratio; None means 0.8 for SIFT, off for DISK
     filter_threshold: float = 0.1  # learned matchers: minimum match score
-    weights: str | None = None  # learned matchers: another checkpoint
+    weights: str | None = None  # another checkpoint (CoMatcher: None, its blocks untrained)
     batch_size: int = 8
 
 

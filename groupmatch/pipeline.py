@@ -323,11 +323,15 @@ def matched_by(summary: dict) -> str:
 
 
 def make_comatcher(config: Config):
+    """CoMatcher with ``--weights`` as its multi-view modules; without, the modules untrained
+    (zero gates: LightGlue's trunk with CoMatcher's multi-view correlation). The trained file
+    that ships (``groupmatch/weights/comatcher_disk.pt``) loses to LightGlue at 2048 keypoints
+    (docs/MODEL_CARD.md), so it is no default until weights that beat LightGlue replace it."""
     from .models.comatcher import load_comatcher
-    from .models.weights import select_device, shipped_weight_path
+    from .models.weights import select_device
 
     return load_comatcher(
-        mv_weights=config.matcher.weights or shipped_weight_path("comatcher_disk.pt"),
+        mv_weights=config.matcher.weights,
         device=select_device(config.device),
         filter_threshold=config.matcher.filter_threshold,
     )

@@ -578,8 +578,14 @@ def test_multiview_state_dict_round_trip(tmp_path):
     torch.manual_seed(0)
     model = CoMatcher(gate_init=0.1)
     state = model.multiview_state_dict()
-    assert state and all(k.startswith(("source_cross.", "target_cross.")) for k in state)
+    prefixes = ("source_cross.", "target_cross.", "token_confidence.")
+    assert state and all(k.startswith(prefixes) for k in state)
     assert len([k for k in state if k.endswith(".gate")]) == 18
+    # CoMatcher's own confidence heads start as copies of LightGlue's
+    heads = [k for k in state if k.startswith("token_confidence.")]
+    assert len(heads) == 16
+    lg_state = model.lightglue.state_dict()
+    assert all(torch.equal(state[k], lg_state[k]) for k in heads)
     assert torch.equal(state["source_cross.0.gate"], torch.full((256,), 0.1))
     path = tmp_path / "mv.pth"
     torch.save(state, path)
@@ -591,6 +597,20 @@ def test_multiview_state_dict_round_trip(tmp_path):
     )
     torch.save({**state, "extra": torch.zeros(1)}, path)
     with pytest.raises(GroupmatchError, match="unexpected"):
+        CoMatcher(mv_weights=str(path))
+    # A file of trained heads replaces LightGlue's; a file from before the heads keeps them.
+    state["token_confidence.3.token.0.bias"] = torch.tensor([2.5])
+    torch.save(state, path)
+    assert CoMatcher(mv_weights=str(path)).token_confidence[3].token[0].bias.item() == 2.5
+    old = {k: v for k, v in state.items() if not k.startswith("token_confidence.")}
+    torch.save(old, path)
+    loaded = CoMatcher(mv_weights=str(path))
+    assert torch.equal(
+        loaded.token_confidence[3].token[0].bias, loaded.lightglue.token_confidence[3].token[0].bias
+    )
+    del state["token_confidence.3.token.0.bias"]  # some heads but not all: an error
+    torch.save(state, path)
+    with pytest.raises(GroupmatchError, match="missing"):
         CoMatcher(mv_weights=str(path))
 
 

@@ -139,3 +139,84 @@ def test_training_resumes_to_the_same_weights(tmp_path):
     assert all(v.dtype == torch.float16 for v in wa.values())
     steps = [r["step"] for r in map(yaml.safe_load, (tmp_path / "b" / "log.jsonl").open())]
     assert steps == [1, 2, 3]
+
+
+def test_confidence_bce_trains_comatchers_own_heads():
+    from groupmatch.models.comatcher import group_inputs
+    from groupmatch.training.losses import comatcher_loss
+    from groupmatch.training.model import build_model, forward_with_layers, set_trainable
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+
+    def feats(n):
+        return {
+            "keypoints": rng.uniform(0, 100, (n, 2)).astype(np.float32),
+            "descriptors": rng.normal(size=(n, 128)).astype(np.float32),
+            "image_size": np.array([100, 100]),
+        }
+
+    data = group_inputs(feats(24), [feats(20), feats(20)], None)
+    data["labels0"] = torch.from_numpy(rng.integers(-1, 24, (2, 20)))
+    data["labels1"] = torch.full((2, 24), -1)
+    model = build_model({})
+    names = set_trainable(model)
+    assert any(n.startswith("token_confidence.") for n in names)
+    assert not any(n.startswith("lightglue.") for n in names)
+    model.train()
+    pred, layer_scores = forward_with_layers(model, data)
+    conf = comatcher_loss(pred, layer_scores, data, alpha=1.0)["conf"]
+    heads = list(model.token_confidence.parameters())
+    grads = torch.autograd.grad(conf, heads)
+    assert conf.item() > 0
+    assert all(g.abs().sum() > 0 for g in grads)  # every layer's head gets a gradient
+
+
+def test_homography_groups_have_exact_labels_and_tracks(tmp_path):
+    import cv2
+
+    from groupmatch.training.data import load_scene
+    from groupmatch.training.homography import (
+        apply_homography,
+        build_photo_scene,
+        default_homography,
+        homography_error,
+    )
+
+    rng = np.random.default_rng(0)
+    photo = cv2.resize(rng.integers(0, 255, (40, 60, 3), dtype=np.uint8), (300, 200))
+    cv2.imwrite(str(tmp_path / "photo.png"), photo)
+    hconf = {**default_homography, "size": [160, 120], "views": 4, "min_matches": 5}
+    hconf.update(noise=0.0, blur=0.0)
+    features = {"type": "disk", "max_keypoints": 256, "resize_max": None}
+    cache = build_photo_scene(
+        tmp_path / "s", tmp_path / "photo.png", 3, {"num_sources": [2, 3]}, hconf, features
+    )
+    scene = load_scene(cache)
+    assert scene["kind"] == "homography" and scene["groups"]
+    H = scene["H"].numpy()
+    kp = [f["keypoints"].numpy() for f in scene["features"]]
+    checked = 0
+    for g in scene["groups"]:
+        t = g["target"]
+        assert t not in g["sources"] and 2 <= len(g["sources"]) <= 3
+        for s, lab0 in zip(g["sources"], g["labels0"], strict=True):
+            lab0 = lab0.numpy()
+            sel = np.flatnonzero(lab0 >= 0)
+            assert len(sel) >= 5  # min_matches
+            proj = apply_homography(H[t] @ np.linalg.inv(H[s]), kp[s][sel])
+            assert np.linalg.norm(proj - kp[t][lab0[sel]], axis=1).max() < 3.0
+            # the true homography from the labelled matches: corner error near zero
+            assert homography_error(kp[s][sel], proj, H[s], H[t], (160, 120)) < 1e-3
+            checked += len(sel)
+        # tracks join sources' points that the warps say are the same photo point
+        ids = [x.numpy() for x in g["track_ids"]]
+        a, b = g["sources"][:2]
+        shared = np.intersect1d(ids[0][ids[0] >= 0], ids[1][ids[1] >= 0])
+        for track in shared[:20]:
+            u, v = np.flatnonzero(ids[0] == track)[0], np.flatnonzero(ids[1] == track)[0]
+            p = apply_homography(H[b] @ np.linalg.inv(H[a]), kp[a][[u]])[0]
+            assert np.linalg.norm(p - kp[b][v]) < 3.0
+    assert checked > 50
+    # rebuilt from the cache, not recomputed
+    assert build_photo_scene(tmp_path / "s", tmp_path / "photo.png", 3, {}, hconf, features) == cache

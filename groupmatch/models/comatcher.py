@@ -20,9 +20,11 @@ Source and Target Cross enter through ``x + g * MLP([x | m])`` with a per-channe
 initialised to ``gate_init`` (0): untrained, they are the identity, and with ``correlation`` off the
 model reproduces LightGlue pair by pair (with the same depth and width adaptivity).
 
-Confidences: after each layer ``l < L - 1`` LightGlue's ``token_confidence[l]`` scores every point;
-the source points' values drive the correlation of layer ``l + 1`` (the head was trained on that
-layer's input). The paper gives no values for the thresholds ``theta``, only that they rise in
+Confidences: after each layer ``l < L - 1`` CoMatcher's own ``token_confidence[l]`` scores every
+point; the source points' values drive the correlation of layer ``l + 1``. The heads start as copies
+of LightGlue's (trained on that layer's two-view features) and are trained on CoMatcher's features
+with the confidence BCE (``groupmatch.training.losses.confidence_bce``). The paper gives no values
+for the thresholds ``theta``, only that they rise in
 later layers; the default rises linearly from 0.8 at layer 1 to 0.95 at layer L-1, chosen on the
 tuning split of ``benchmarks/bench_quadruplets.py`` (the schedule whose smallest AUC@5 difference
 to LightGlue over the tuning sets is largest) among constant, falling and rising schedules;
@@ -68,6 +70,7 @@ from ..tracks import mate_table, track_mates
 from .lightglue import (
     Attention,
     LightGlue,
+    TokenConfidence,
     _ffn,
     _model_device,
     _to_numpy_matches,
@@ -84,7 +87,10 @@ from .lightglue import (
 )
 from .weights import load_state_dict
 
-MULTIVIEW_PREFIXES = ("source_cross.", "target_cross.")
+MULTIVIEW_PREFIXES = ("source_cross.", "target_cross.", "token_confidence.")
+# Multi-view files from before CoMatcher had its own confidence heads lack these keys: the heads
+# then keep their initialisation (LightGlue's).
+OPTIONAL_PREFIXES = ("token_confidence.",)
 
 
 def theta_schedule(theta: Sequence[float], n_layers: int) -> list[float]:
@@ -663,17 +669,25 @@ class CoMatcher(nn.Module):
         self.target_cross = nn.ModuleList(
             [TargetCrossBlock(d, h, gate, conf["flash"]) for _ in range(n)]
         )
+        # CoMatcher's own per-layer confidence heads, initialised from LightGlue's and trained on
+        # CoMatcher's features (the paper's L_conf); they drive adaptive depth, pruning and the
+        # correlation threshold.
+        self.token_confidence = nn.ModuleList([TokenConfidence(d) for _ in range(max(n - 1, 0))])
+        self.token_confidence.load_state_dict(self.lightglue.token_confidence.state_dict())
         if conf["mv_weights"]:
             self.load_multiview_state_dict(load_state_dict(conf["mv_weights"]))
 
     def multiview_state_dict(self) -> dict[str, torch.Tensor]:
-        """The new modules' parameters only (Source and Target Cross of every layer)."""
+        """The new modules' parameters only (Source and Target Cross of every layer, and the
+        confidence heads)."""
         return {k: v for k, v in self.state_dict().items() if k.startswith(MULTIVIEW_PREFIXES)}
 
     def load_multiview_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Load :meth:`multiview_state_dict` output on top of the LightGlue weights (strict)."""
         expected = set(self.multiview_state_dict())
         missing, unexpected = expected - set(state), set(state) - expected
+        if not any(k.startswith(OPTIONAL_PREFIXES) for k in state):
+            missing = {k for k in missing if not k.startswith(OPTIONAL_PREFIXES)}
         if missing or unexpected:
             raise GroupmatchError(
                 "multi-view weights do not fit this CoMatcher: "
@@ -820,7 +834,7 @@ class CoMatcher(nn.Module):
             x_s, x_t = ks.put(x_s, active, xs), kt.put(x_t, active, xt)
             if i == n_layers - 1:
                 break
-            head = lg.token_confidence[i]
+            head = self.token_confidence[i]
             token_s = head.score(xs)  # (A, K) of the points in play
             if conf_now is None:
                 conf_now = x_s.new_zeros((m, n))

@@ -306,6 +306,25 @@ def true_matches(
     p_ji, vis_ji = project_keypoints(
         kpts_j, depth_j, K_j, R_j, t_j, K_i, R_i, t_i, depth_i, rel_tol
     )
+    return labels_from_projections(
+        kpts_i, kpts_j, p_ij, vis_ij, p_ji, vis_ji, match_px, unmatched_px
+    )
+
+
+def labels_from_projections(
+    kpts_i: np.ndarray,
+    kpts_j: np.ndarray,
+    p_ij: np.ndarray,
+    vis_ij: np.ndarray,
+    p_ji: np.ndarray,
+    vis_ji: np.ndarray,
+    match_px: float = 3.0,
+    unmatched_px: float = 5.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`true_matches`'s labels from the keypoints (N, 2), (M, 2), their projections into
+    the other image p_ij (N, 2), p_ji (M, 2) and whether they are visible there (bool)."""
+    kpts_i = np.asarray(kpts_i, np.float64).reshape(-1, 2)
+    kpts_j = np.asarray(kpts_j, np.float64).reshape(-1, 2)
     n, m = len(kpts_i), len(kpts_j)
     if n == 0 or m == 0:
         return np.zeros((0, 2), np.int64), np.arange(n), np.arange(m)

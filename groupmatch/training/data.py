@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..errors import GroupmatchError
 from ..features import extract
 from ..io import read_features
 from ..models.comatcher import group_inputs
@@ -113,6 +114,36 @@ def _pair_labels(gt, names, depths, feats, i, j):
     )
 
 
+def label_group(feats: list[dict], target: int, sources: list[int], labels) -> dict:
+    """One cached group: labels of each source against the target and the sources' tracks
+    from their true matches. ``labels(i, j)`` gives (matches, unmatched_i, unmatched_j)."""
+    lab0s, lab1s = [], []
+    n_t = len(feats[target]["keypoints"])
+    for s in sources:
+        mt, u0, u1 = labels(s, target)
+        l0, l1 = label_vectors(mt, u0, u1, len(feats[s]["keypoints"]), n_t)
+        lab0s.append(torch.from_numpy(l0))
+        lab1s.append(torch.from_numpy(l1))
+    m = len(sources)
+    src_matches = {
+        (a, b): labels(sources[a], sources[b])[0] for a in range(m) for b in range(a + 1, m)
+    }
+    track_ids = build_tracks([len(feats[s]["keypoints"]) for s in sources], src_matches)
+    return {
+        "target": target,
+        "sources": list(sources),
+        "labels0": lab0s,
+        "labels1": lab1s,
+        "track_ids": [torch.from_numpy(x) for x in track_ids],
+    }
+
+
+def feature_record(f: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """The tensors of an ``io.read_features`` dict that a label cache keeps."""
+    keys = ("keypoints", "descriptors", "image_size", "scores")
+    return {k: torch.from_numpy(np.asarray(f[k])) for k in keys}
+
+
 def build_scene(scene_dir: Path, spec: dict, conf: dict, textures: Path) -> Path:
     """Render a scene, extract its features and write its label cache (each step skipped when
     already done, so an interrupted build resumes). Returns the cache path."""
@@ -141,44 +172,13 @@ def build_scene(scene_dir: Path, spec: dict, conf: dict, textures: Path) -> Path
             pair_cache[(i, j)] = _pair_labels(gt, names, depths, feats, i, j)
         return pair_cache[(i, j)]
 
-    out_groups = []
-    for t, sources in groups:
-        lab0s, lab1s = [], []
-        for s in sources:
-            mt, u0, u1 = labels(s, t)
-            l0, l1 = label_vectors(
-                mt, u0, u1, len(feats[s]["keypoints"]), len(feats[t]["keypoints"])
-            )
-            lab0s.append(torch.from_numpy(l0))
-            lab1s.append(torch.from_numpy(l1))
-        src_matches = {}
-        for a in range(len(sources)):
-            for b in range(a + 1, len(sources)):
-                src_matches[(a, b)] = labels(sources[a], sources[b])[0]
-        track_ids = build_tracks([len(feats[s]["keypoints"]) for s in sources], src_matches)
-        out_groups.append(
-            {
-                "target": t,
-                "sources": list(sources),
-                "labels0": lab0s,
-                "labels1": lab1s,
-                "track_ids": [torch.from_numpy(x) for x in track_ids],
-            }
-        )
+    out_groups = [label_group(feats, t, sources, labels) for t, sources in groups]
     data = {
         "names": names,
         "K": torch.from_numpy(gt[names[0]]["K"]),
         "R": torch.from_numpy(np.stack([gt[n]["R"] for n in names])),
         "t": torch.from_numpy(np.stack([gt[n]["t"] for n in names])),
-        "features": [
-            {
-                "keypoints": torch.from_numpy(f["keypoints"]),
-                "descriptors": torch.from_numpy(f["descriptors"]),
-                "image_size": torch.from_numpy(np.asarray(f["image_size"])),
-                "scores": torch.from_numpy(f["scores"]),
-            }
-            for f in feats
-        ],
+        "features": [feature_record(f) for f in feats],
         "groups": out_groups,
     }
     tmp = cache.with_suffix(".tmp")
@@ -200,6 +200,35 @@ def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
         out.append(build_scene(root / spec["name"], spec, conf, tex))
         if progress:
             print(f"[{split}] {k + 1}/{len(specs)} {spec['name']} done", flush=True)
+    return out
+
+
+def split_photos(conf: dict, split: str) -> list[Path]:
+    """The photos of a split (:func:`texture_splits`, sorted): bsds500 [0, val_texture_split)
+    train, the rest and misc validation."""
+    folder = texture_splits(Path(conf["textures"]), Path(conf["root"]), conf["val_texture_split"])
+    return sorted(folder[split].iterdir())
+
+
+def build_homography_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
+    """Build (or reuse) the homography scenes of ``split``: one per photo, the first
+    ``homography.{split}_photos`` of the split's photos (null: all). Returns the cache paths."""
+    from .homography import build_photo_scene, default_homography
+
+    hconf = {**default_homography, **(conf.get("homography") or {})}
+    if not conf["textures"]:
+        raise GroupmatchError("Homography groups need photos: set data.textures.")
+    photos = split_photos(conf, split)
+    count = hconf.get(f"{split}_photos")
+    photos = photos if count is None else photos[: int(count)]
+    features = dict(hconf.get("features") or conf["features"])
+    root = Path(conf["root"]) / f"homography_{split}"
+    seed0 = int(hconf.get("seed", 5000)) + (0 if split == "train" else 100000)
+    out = []
+    for k, photo in enumerate(photos):
+        out.append(build_photo_scene(root / f"{k:04d}", photo, seed0 + k, conf, hconf, features))
+        if progress and ((k + 1) % 20 == 0 or k + 1 == len(photos)):
+            print(f"[homography {split}] {k + 1}/{len(photos)} done", flush=True)
     return out
 
 

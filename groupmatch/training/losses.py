@@ -88,5 +88,5 @@ def comatcher_loss(
         "total": nll + alpha * conf,
         "nll": nll_layers[-1].detach(),
         "nll_layers": nll_layers.detach(),
-        "conf": conf.detach(),
+        "conf": conf,  # keeps its graph: the heads train by it alone
     }

@@ -10,6 +10,7 @@ import torch
 
 from ..evaluate import pose_auc, pose_error_deg
 from .data import group_batch, top_keypoints
+from .homography import homography_error
 
 AUC_THRESHOLDS = (5, 10, 20)
 
@@ -66,6 +67,19 @@ def relative_pose_error(
     return pose_error_deg(pose.rotation.matrix(), pose.translation, R0, t0, R1, t1)
 
 
+def pair_error(scene: dict, s_idx: int, t_idx: int, x_s, x_t, size) -> float:
+    """The error behind the AUC of one source-target pair from its matched pixels: relative
+    pose (degrees, true intrinsics) on 3D scenes, mean corner error of the homography (pixels)
+    on homography scenes."""
+    if scene.get("kind") == "homography":
+        H = scene["H"].numpy()
+        return homography_error(x_s, x_t, H[s_idx], H[t_idx], size)
+    R, t = scene["R"].numpy(), scene["t"].numpy()
+    return relative_pose_error(
+        x_s, x_t, scene["K"].numpy(), size, R[s_idx], t[s_idx], R[t_idx], t[t_idx]
+    )
+
+
 def evaluate_groups(
     predict: Callable[[dict[str, torch.Tensor]], torch.Tensor],
     scenes: list[dict],
@@ -75,7 +89,8 @@ def evaluate_groups(
 ) -> dict[str, float]:
     """Metrics of ``predict`` (group inputs -> matches0 (M, N)) over the groups of ``scenes``
     (every scene's groups in turn, the first ``max_groups`` of that order), each image with its
-    ``max_keypoints`` best keypoints. spread: take ``max_groups`` evenly spaced groups instead."""
+    ``max_keypoints`` best keypoints. spread: take ``max_groups`` evenly spaced groups instead.
+    The AUCs are of :func:`pair_error` (degrees or pixels): pass scenes of one kind."""
     correct = predicted = positives = total = 0
     errors = []
     items = [(s, g) for s in scenes for g in s["groups"]]
@@ -86,7 +101,6 @@ def evaluate_groups(
         keep_t = top_keypoints(scene["features"][group["target"]]["scores"], max_keypoints)
         with torch.no_grad():
             m0 = predict(data).cpu().numpy()
-        K = scene["K"].numpy()
         t_idx = group["target"]
         kt = _kept(scene["features"][t_idx]["keypoints"].numpy(), keep_t)
         size = scene["features"][t_idx]["image_size"].numpy()
@@ -99,18 +113,7 @@ def evaluate_groups(
             keep_s = top_keypoints(scene["features"][s_idx]["scores"], max_keypoints)
             ks = _kept(scene["features"][s_idx]["keypoints"].numpy(), keep_s)
             sel = np.flatnonzero(mk >= 0)
-            errors.append(
-                relative_pose_error(
-                    ks[sel],
-                    kt[mk[sel]],
-                    K,
-                    size,
-                    scene["R"][s_idx].numpy(),
-                    scene["t"][s_idx].numpy(),
-                    scene["R"][t_idx].numpy(),
-                    scene["t"][t_idx].numpy(),
-                )
-            )
+            errors.append(pair_error(scene, s_idx, t_idx, ks[sel], kt[mk[sel]], size))
     aucs = pose_auc(np.array(errors), AUC_THRESHOLDS)
     out = {f"auc@{t}": a for t, a in zip(AUC_THRESHOLDS, aucs, strict=True)}
     out["precision"] = 100.0 * correct / max(predicted, 1)

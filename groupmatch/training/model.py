@@ -22,14 +22,15 @@ def build_model(conf: dict) -> CoMatcher:
     return CoMatcher({k: conf[k] for k in MODEL_KEYS if k in conf})
 
 
-def set_trainable(model: CoMatcher, train_trunk: bool = False, train_confidence: bool = False):
-    """Multi-view modules always train; the LightGlue trunk and its token-confidence heads only
-    on request. Returns the names of the trainable parameters."""
+def set_trainable(model: CoMatcher, train_trunk: bool = False, train_confidence: bool = True):
+    """Multi-view modules always train, CoMatcher's own confidence heads with
+    ``train_confidence`` (by the confidence BCE alone: their input is detached), the LightGlue
+    trunk only with ``train_trunk``. Returns the names of the trainable parameters."""
     for name, p in model.named_parameters():
         if name.startswith(("source_cross.", "target_cross.")):
             p.requires_grad_(True)
-        elif name.startswith("lightglue.token_confidence."):
-            p.requires_grad_(train_trunk or train_confidence)
+        elif name.startswith("token_confidence."):
+            p.requires_grad_(train_confidence)
         else:
             p.requires_grad_(train_trunk)
     return [n for n, p in model.named_parameters() if p.requires_grad]

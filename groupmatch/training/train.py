@@ -28,13 +28,15 @@ import yaml
 from tqdm import tqdm
 
 from ..errors import GroupmatchError
-from .data import build_split, group_batch, load_scene
+from ..models.weights import select_device
+from .data import build_homography_split, build_split, group_batch, load_scene
 from .losses import comatcher_loss
 from .metrics import evaluate_groups
 from .model import build_model, forward_with_layers, set_trainable, trainable_state_dict
 
 CHECKPOINT = "checkpoint.pt"
 EXPORT = "comatcher_mv.pt"
+BEST = "comatcher_mv_best.pt"  # the multi-view modules at the best validation score so far
 
 default_config = {
     "data": {
@@ -54,13 +56,16 @@ default_config = {
         "features": {"type": "disk", "max_keypoints": 512, "resize_max": None},
         "max_keypoints": 256,  # per image in training and validation (best DISK scores)
         "tracks": "true_matches",
+        # share of training groups from each source: 3D synthetic scenes, homographies of photos
+        "mix": {"synthetic": 1.0, "homography": 0.0},
+        "homography": {},  # groupmatch.training.homography.default_homography, train/val_photos
     },
     "model": {
         "multiview": True,
         "geometric": True,
         "correlation": True,
         "train_trunk": False,
-        "train_confidence": False,
+        "train_confidence": True,  # CoMatcher's own confidence heads (the BCE term)
     },
     "optim": {
         "lr": 3.0e-4,
@@ -82,6 +87,7 @@ default_config = {
         "val_groups": 24,
         "log_every": 10,
         "log": "log.jsonl",
+        "device": "cpu",  # cpu | cuda | auto
     },
 }
 
@@ -133,10 +139,13 @@ def make_optimizer(model: torch.nn.Module, conf: dict) -> torch.optim.Optimizer:
     return torch.optim.AdamW(groups, weight_decay=conf["weight_decay"])
 
 
-def save_checkpoint(path: Path, model, optimizer, step: int, rng, conf: dict) -> None:
+def save_checkpoint(
+    path: Path, model, optimizer, step: int, rng, conf: dict, best: dict | None = None
+) -> None:
     """Atomically write the training state (tensors and plain containers only)."""
     state = {
         "step": step,
+        "best": best or {},
         "model": trainable_state_dict(model),
         "optimizer": optimizer.state_dict(),
         "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
@@ -147,8 +156,8 @@ def save_checkpoint(path: Path, model, optimizer, step: int, rng, conf: dict) ->
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Path, model, optimizer, rng) -> int:
-    """Restore a :func:`save_checkpoint` file; returns its step."""
+def load_checkpoint(path: Path, model, optimizer, rng) -> tuple[int, dict]:
+    """Restore a :func:`save_checkpoint` file; returns its step and best validation record."""
     state = torch.load(path, weights_only=True)
     own = trainable_state_dict(model)
     if set(state["model"]) != set(own):
@@ -160,7 +169,7 @@ def load_checkpoint(path: Path, model, optimizer, rng) -> int:
     optimizer.load_state_dict(state["optimizer"])
     rng.bit_generator.state = state["rng"]["numpy"]
     torch.set_rng_state(state["rng"]["torch"])
-    return int(state["step"])
+    return int(state["step"]), dict(state.get("best") or {})
 
 
 def export_weights(model, path: Path) -> Path:
@@ -176,13 +185,44 @@ def export_weights(model, path: Path) -> Path:
 def validate(
     model, scenes: list[dict], max_groups: int | None = None, max_keypoints: int | None = None
 ) -> dict[str, float]:
-    """AUC@5/10/20 of relative pose, precision and recall of ``model`` on validation groups."""
+    """AUC@5/10/20 (of relative pose, or of the homography's corner error in pixels),
+    precision and recall of ``model`` on validation groups of one kind."""
     was_training = model.training
     model.eval()
     try:
-        return evaluate_groups(lambda d: model(d)["matches0"], scenes, max_groups, max_keypoints)
+        return evaluate_groups(
+            lambda d: model(d)["matches0"], scenes, max_groups, max_keypoints, spread=True
+        )
     finally:
         model.train(was_training)
+
+
+def validate_kinds(model, val: dict[str, list[dict]], conf: dict) -> dict[str, dict]:
+    """:func:`validate` on each kind of validation scenes; ``score`` is the mean AUC@5."""
+    tconf = conf["train"]
+    out = {
+        kind: validate(model, scenes, tconf["val_groups"], conf["data"]["max_keypoints"])
+        for kind, scenes in val.items()
+        if scenes
+    }
+    out["score"] = float(np.mean([m["auc@5"] for m in out.values()])) if out else 0.0
+    return out
+
+
+def load_splits(dconf: dict, split: str, progress: bool) -> dict[str, list[dict]]:
+    """The scenes of ``split`` by kind (``synthetic``, ``homography``); a kind whose share in
+    ``data.mix`` is 0 is not built."""
+    mix = dconf.get("mix") or {"synthetic": 1.0}
+    unknown = set(mix) - {"synthetic", "homography"}
+    if unknown:
+        raise GroupmatchError(f"data.mix: unknown sources {sorted(unknown)}")
+    out = {}
+    if mix.get("synthetic", 0) > 0:
+        out["synthetic"] = [load_scene(p) for p in build_split(dconf, split, progress)]
+    if mix.get("homography", 0) > 0:
+        paths = build_homography_split(dconf, split, progress)
+        out["homography"] = [load_scene(p) for p in paths]
+    return out
 
 
 def _log(path: Path, record: dict) -> None:
@@ -220,35 +260,43 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     out_dir = Path(tconf["out_dir"])
     ckpt_path, log_path = out_dir / CHECKPOINT, out_dir / tconf["log"]
 
-    train_scenes = [load_scene(p) for p in build_split(conf["data"], "train", progress)]
-    val_scenes = []
-    if tconf["val_every"]:
-        val_scenes = [load_scene(p) for p in build_split(conf["data"], "val", progress)]
-    items = [(s, g) for s in train_scenes for g in s["groups"]]
+    train_scenes = load_splits(conf["data"], "train", progress)
+    val_scenes = load_splits(conf["data"], "val", progress) if tconf["val_every"] else {}
+    items = {k: [(s, g) for s in scenes for g in s["groups"]] for k, scenes in train_scenes.items()}
+    items = {k: v for k, v in items.items() if v}
     if not items:
         raise GroupmatchError("No training groups: check data.overlap and data.num_sources.")
+    kinds = sorted(items)
+    share = np.array([float(conf["data"]["mix"].get(k, 0)) for k in kinds])
+    share = share / share.sum()
 
+    device = select_device(tconf.get("device") or "cpu")
     torch.manual_seed(tconf["seed"])
     rng = np.random.default_rng(tconf["seed"])
     model = build_model(mconf)
     set_trainable(model, mconf["train_trunk"], mconf["train_confidence"])
-    model.train()
+    model.to(device).train()
     optimizer = make_optimizer(model, oconf)
 
-    step = 0
+    step, best = 0, {}
     if resume and ckpt_path.is_file():
-        step = load_checkpoint(ckpt_path, model, optimizer, rng)
+        step, best = load_checkpoint(ckpt_path, model, optimizer, rng)
     elif log_path.exists():
         log_path.unlink()
     steps = int(oconf["steps"])
     end = steps if stop_after is None else min(steps, int(stop_after))
     params = [p for p in model.parameters() if p.requires_grad]
+    if val_scenes and step == 0 and end > 0:
+        # the untrained model: where the curves start
+        _log(log_path, {"step": 0, "val": validate_kinds(model, val_scenes, conf), "seconds": 0})
     bar = tqdm(total=steps, initial=step, desc="train", unit="step", disable=not progress)
     window: list[dict] = []
     t0 = time.time()
     while step < end:
-        scene, group = items[int(rng.integers(len(items)))]
+        kind = kinds[int(rng.choice(len(kinds), p=share))] if len(kinds) > 1 else kinds[0]
+        scene, group = items[kind][int(rng.integers(len(items[kind])))]
         data = group_batch(scene, group, conf["data"]["max_keypoints"])
+        data = {k: v.to(device) for k, v in data.items()}
         factor = lr_factor(step, steps, oconf["warmup"], oconf["min_lr_factor"])
         for g in optimizer.param_groups:
             g["lr"] = g["base_lr"] * factor
@@ -284,13 +332,14 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
                 },
             )
             window = []
-        if step % tconf["checkpoint_every"] == 0 or step == end:
-            save_checkpoint(ckpt_path, model, optimizer, step, rng, conf)
-        if tconf["val_every"] and (step % tconf["val_every"] == 0 or step == steps):
-            metrics = validate(
-                model, val_scenes, tconf["val_groups"], conf["data"]["max_keypoints"]
-            )
+        if val_scenes and (step % tconf["val_every"] == 0 or step == steps):
+            metrics = validate_kinds(model, val_scenes, conf)
             _log(log_path, {"step": step, "val": metrics, "seconds": time.time() - t0})
+            if metrics["score"] > best.get("score", -1.0):
+                best = {"step": step, "score": metrics["score"]}
+                export_weights(model, out_dir / BEST)
+        if step % tconf["checkpoint_every"] == 0 or step == end:
+            save_checkpoint(ckpt_path, model, optimizer, step, rng, conf, best)
     bar.close()
     return export_weights(model, out_dir / EXPORT)
 
