@@ -434,6 +434,47 @@ def draw_histogram(lengths: np.ndarray, height: int, width: int = 260) -> np.nda
     return out
 
 
+def draw_curves(
+    series: dict[str, tuple[Sequence[float], Sequence[float]]],
+    title: str,
+    width: int = 420,
+    height: int = 260,
+) -> np.ndarray:
+    """Line chart of named (x, y) series on shared axes, with a legend and the axis ranges."""
+    out = np.full((height, width, 3), 255, np.uint8)
+    put_text(out, title, (10, 20), 0.45)
+    x0, y0, x1, y1 = 50, 34, width - 12, height - 40
+    cv2.rectangle(out, (x0, y0), (x1, y1), GREY, 1)
+    pts = [(np.asarray(x, float), np.asarray(y, float)) for x, y in series.values()]
+    pts = [(x[np.isfinite(y)], y[np.isfinite(y)]) for x, y in pts]
+    if not any(len(x) for x, _ in pts):
+        put_text(out, "no data yet", (x0 + 10, y0 + 30), 0.4)
+        return out
+    xs = np.concatenate([x for x, _ in pts])
+    ys = np.concatenate([y for _, y in pts])
+    lo_x, hi_x = float(xs.min()), float(xs.max()) if xs.max() > xs.min() else float(xs.min()) + 1
+    lo_y, hi_y = float(ys.min()), float(ys.max())
+    if hi_y - lo_y < 1e-9:
+        lo_y, hi_y = lo_y - 0.5, hi_y + 0.5
+    colors = group_colors(len(series))
+    for k, (name, (x, y)) in enumerate(zip(series, pts, strict=True)):
+        u = x0 + (x - lo_x) / (hi_x - lo_x) * (x1 - x0)
+        v = y1 - (y - lo_y) / (hi_y - lo_y) * (y1 - y0)
+        line = np.round(np.stack([u, v], -1)).astype(np.int32)
+        if len(line) > 1:
+            cv2.polylines(out, [line], False, _color(colors[k]), 2, cv2.LINE_AA)
+        elif len(line):
+            cv2.circle(out, tuple(line[0]), 3, _color(colors[k]), -1)
+        put_text(
+            out, name, (x0 + 8 + 130 * (k % 3), height - 8 - 14 * (k // 3)), 0.38, _color(colors[k])
+        )
+    put_text(out, f"{hi_y:.3g}", (4, y0 + 10), 0.35)
+    put_text(out, f"{lo_y:.3g}", (4, y1), 0.35)
+    put_text(out, f"{lo_x:.0f}", (x0, y1 + 14), 0.35)
+    put_text(out, f"{hi_x:.0f}", (x1 - 30, y1 + 14), 0.35)
+    return out
+
+
 def draw_keypoints(image: np.ndarray, kpts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """Keypoints in no track as small grey dots, the others coloured by track length."""
     out = image.copy()

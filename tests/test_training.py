@@ -220,3 +220,49 @@ def test_homography_groups_have_exact_labels_and_tracks(tmp_path):
     assert checked > 50
     # rebuilt from the cache, not recomputed
     assert build_photo_scene(tmp_path / "s", tmp_path / "photo.png", 3, {}, hconf, features) == cache
+
+
+def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
+    import json
+
+    import cv2
+
+    from groupmatch.training.train import BEST, CURVES
+
+    rng = np.random.default_rng(1)
+    (tmp_path / "tex" / "bsds500").mkdir(parents=True)
+    for k in range(2):
+        photo = cv2.resize(rng.integers(0, 255, (30, 45, 3), dtype=np.uint8), (240, 160))
+        cv2.imwrite(str(tmp_path / "tex" / "bsds500" / f"{k}.png"), photo)
+    path = _tiny_config(tmp_path, "h")
+    conf = yaml.safe_load(path.read_text())
+    conf["data"].update(
+        textures=str(tmp_path / "tex"),
+        val_texture_split=1,  # photo 0 trains, photo 1 validates
+        val_scenes=1,
+        mix={"synthetic": 0.5, "homography": 0.5},
+        homography={"size": [128, 96], "views": 3, "min_matches": 3, "train_photos": 1},
+    )
+    conf["train"].update(val_every=2, val_groups=2)
+    conf["optim"]["steps"] = 4
+    path.write_text(yaml.safe_dump(conf))
+    train(path, progress=False)
+    records = [json.loads(line) for line in (tmp_path / "h" / "log.jsonl").open()]
+    val = [r for r in records if "val" in r]
+    assert [r["step"] for r in val] == [0, 2, 4]  # the untrained model first
+    for r in val:
+        assert {"synthetic", "homography"} <= set(r["val"])
+        assert 0 <= r["val"]["homography"]["auc@5"] <= 100 and r["val"]["homography"]["pairs"] > 0
+        assert r["val"]["score"] == pytest.approx(
+            (r["val"]["synthetic"]["auc@5"] + r["val"]["homography"]["auc@5"]) / 2
+        )
+    assert (tmp_path / "h" / BEST).is_file()
+    assert cv2.imread(str(tmp_path / "h" / CURVES)).shape[0] > 100
+    # both kinds of scene were built; the validation photo is not among the training ones
+    train_photo = torch.load(
+        tmp_path / "data" / "homography_train" / "0000" / "groups.pt", weights_only=True
+    )["photo"]
+    val_photo = torch.load(
+        tmp_path / "data" / "homography_val" / "0000" / "groups.pt", weights_only=True
+    )["photo"]
+    assert train_photo != val_photo

@@ -114,9 +114,12 @@ def _pair_labels(gt, names, depths, feats, i, j):
     )
 
 
-def label_group(feats: list[dict], target: int, sources: list[int], labels) -> dict:
-    """One cached group: labels of each source against the target and the sources' tracks
-    from their true matches. ``labels(i, j)`` gives (matches, unmatched_i, unmatched_j)."""
+def label_group(
+    feats: list[dict], target: int, sources: list[int], labels, source_tracks=None
+) -> dict:
+    """One cached group: labels of each source against the target and the sources' tracks.
+    ``labels(i, j)`` gives (matches, unmatched_i, unmatched_j); ``source_tracks(sources)`` the
+    sources' track ids (None: tracks of the true matches among the sources)."""
     lab0s, lab1s = [], []
     n_t = len(feats[target]["keypoints"])
     for s in sources:
@@ -125,10 +128,13 @@ def label_group(feats: list[dict], target: int, sources: list[int], labels) -> d
         lab0s.append(torch.from_numpy(l0))
         lab1s.append(torch.from_numpy(l1))
     m = len(sources)
-    src_matches = {
-        (a, b): labels(sources[a], sources[b])[0] for a in range(m) for b in range(a + 1, m)
-    }
-    track_ids = build_tracks([len(feats[s]["keypoints"]) for s in sources], src_matches)
+    if source_tracks is None:
+        src_matches = {
+            (a, b): labels(sources[a], sources[b])[0] for a in range(m) for b in range(a + 1, m)
+        }
+        track_ids = build_tracks([len(feats[s]["keypoints"]) for s in sources], src_matches)
+    else:
+        track_ids = source_tracks(sources)
     return {
         "target": target,
         "sources": list(sources),
@@ -142,6 +148,28 @@ def feature_record(f: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     """The tensors of an ``io.read_features`` dict that a label cache keeps."""
     keys = ("keypoints", "descriptors", "image_size", "scores")
     return {k: torch.from_numpy(np.asarray(f[k])) for k in keys}
+
+
+def inference_tracks(feats: list[dict], K: np.ndarray):
+    """``source_tracks`` for :func:`label_group` built as inference builds them (connecting's
+    LightGlue, verification and score threshold), with the true intrinsics ``K``."""
+    import pycolmap
+
+    from ..connecting import connect_group
+    from ..matching import LightGlueMatcher
+
+    matcher = LightGlueMatcher({}, device="cpu")
+
+    def camera(f):
+        w, h = (int(v) for v in f["image_size"])
+        params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+        return pycolmap.Camera(model="PINHOLE", width=w, height=h, params=params)
+
+    def source_tracks(sources: list[int]) -> list[np.ndarray]:
+        members = [feats[s] for s in sources]
+        return connect_group(members, matcher, [camera(f) for f in members])[0]
+
+    return source_tracks
 
 
 def build_scene(scene_dir: Path, spec: dict, conf: dict, textures: Path) -> Path:
@@ -160,7 +188,12 @@ def build_scene(scene_dir: Path, spec: dict, conf: dict, textures: Path) -> Path
     feats = [read_features(scene_dir / "features.h5", n) for n in names]
     gt = load_ground_truth(scene_dir)
     depths = [gt[n]["depth"]() for n in names]
-    overlap = np.load(scene_dir / "gt" / "overlap.npy")
+    # the band of data.overlap on the dense pixel overlap, or on the D2-Net co-visibility that
+    # the pipeline's overlap estimates and grouping reads
+    kind = conf.get("overlap_kind", "pixel")
+    if kind not in ("pixel", "covisibility"):
+        raise GroupmatchError(f"data.overlap_kind must be pixel or covisibility, not {kind}")
+    overlap = np.load(scene_dir / "gt" / ("overlap.npy" if kind == "pixel" else "covisibility.npy"))
     rng = np.random.default_rng(spec["seed"])
     groups = pick_groups(
         overlap, rng, tuple(conf["num_sources"]), tuple(conf["overlap"]), conf["groups_per_target"]
@@ -172,7 +205,12 @@ def build_scene(scene_dir: Path, spec: dict, conf: dict, textures: Path) -> Path
             pair_cache[(i, j)] = _pair_labels(gt, names, depths, feats, i, j)
         return pair_cache[(i, j)]
 
-    out_groups = [label_group(feats, t, sources, labels) for t, sources in groups]
+    source_tracks, mode = None, conf.get("tracks", "true_matches")
+    if mode == "lightglue":
+        source_tracks = inference_tracks(feats, gt[names[0]]["K"])
+    elif mode != "true_matches":
+        raise GroupmatchError(f"data.tracks must be true_matches or lightglue, not {mode}")
+    out_groups = [label_group(feats, t, s, labels, source_tracks) for t, s in groups]
     data = {
         "names": names,
         "K": torch.from_numpy(gt[names[0]]["K"]),
@@ -324,9 +362,12 @@ def data_stats(scenes: list[dict]) -> dict:
 if __name__ == "__main__":  # python -m groupmatch.training.data CONFIG [train|val ...]
     import sys
 
-    import yaml
+    from .train import load_config
 
     torch.set_num_threads(int(os.environ.get("GM_THREADS", "1")))
-    cfg = yaml.safe_load(Path(sys.argv[1]).read_text())
+    dconf = load_config(sys.argv[1])["data"]
     for name in sys.argv[2:] or ["val", "train"]:
-        build_split(cfg["data"], name)
+        if dconf["mix"].get("synthetic", 0) > 0:
+            build_split(dconf, name)
+        if dconf["mix"].get("homography", 0) > 0:
+            build_homography_split(dconf, name)

@@ -22,13 +22,21 @@ def build_model(conf: dict) -> CoMatcher:
     return CoMatcher({k: conf[k] for k in MODEL_KEYS if k in conf})
 
 
-def set_trainable(model: CoMatcher, train_trunk: bool = False, train_confidence: bool = True):
-    """Multi-view modules always train, CoMatcher's own confidence heads with
-    ``train_confidence`` (by the confidence BCE alone: their input is detached), the LightGlue
-    trunk only with ``train_trunk``. Returns the names of the trainable parameters."""
+def set_trainable(
+    model: CoMatcher,
+    train_trunk: bool = False,
+    train_confidence: bool = True,
+    layers: list[int] | None = None,
+):
+    """Multi-view modules train (those of ``layers`` only, if given: the others keep their zero
+    gates, so inference skips them), CoMatcher's own confidence heads with ``train_confidence``
+    (by the confidence BCE alone: their input is detached), the LightGlue trunk only with
+    ``train_trunk``. Returns the names of the trainable parameters."""
+    n = len(model.source_cross)
+    chosen = set(range(n)) if layers is None else {int(k) % n for k in layers}
     for name, p in model.named_parameters():
         if name.startswith(("source_cross.", "target_cross.")):
-            p.requires_grad_(True)
+            p.requires_grad_(int(name.split(".")[1]) in chosen)
         elif name.startswith("token_confidence."):
             p.requires_grad_(train_confidence)
         else:

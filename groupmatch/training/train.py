@@ -1,13 +1,19 @@
 """Training loop of CoMatcher's multi-view modules: seeded, checkpointed, resumable.
 
-``train(config_path)`` builds (or reuses) the synthetic training and validation groups, trains
-Source Cross and Target Cross with the LightGlue trunk frozen (``model.train_trunk`` unfreezes
-it), validates periodically, and writes into ``train.out_dir``::
+``train(config_path)`` builds (or reuses) the training and validation groups (3D synthetic scenes
+and homographies of photos, mixed by ``data.mix``), trains Source Cross, Target Cross and
+CoMatcher's confidence heads with the LightGlue trunk frozen (``model.train_trunk`` unfreezes
+it) on ``train.device``, validates periodically, and writes into ``train.out_dir``::
 
-    checkpoint.pt     trainable parameters, optimizer, step, RNG states (weights_only loadable)
+    checkpoint.pt     trainable parameters, optimizer, step, RNG states, best validation
+                      (weights_only loadable)
     log.jsonl         one line per logged step: loss terms and learning rate; ``val`` lines
-                      with AUC@5/10/20, precision and recall
+                      per validation kind (synthetic, homography) with AUC@5/10/20,
+                      precision and recall, and ``score`` (their mean AUC@5); step 0 is the
+                      untrained model
+    curves.png        those curves (rewritten at every validation)
     comatcher_mv.pt   the multi-view modules in fp16 (``CoMatcher.multiview_state_dict``)
+    comatcher_mv_best.pt  the same at the best validation score so far
 
 A run stopped at any point resumes from its last checkpoint and ends with the same weights as an
 uninterrupted run (on CPU).
@@ -29,6 +35,7 @@ from tqdm import tqdm
 
 from ..errors import GroupmatchError
 from ..models.weights import select_device
+from .curves import plot_log
 from .data import build_homography_split, build_split, group_batch, load_scene
 from .losses import comatcher_loss
 from .metrics import evaluate_groups
@@ -37,6 +44,7 @@ from .model import build_model, forward_with_layers, set_trainable, trainable_st
 CHECKPOINT = "checkpoint.pt"
 EXPORT = "comatcher_mv.pt"
 BEST = "comatcher_mv_best.pt"  # the multi-view modules at the best validation score so far
+CURVES = "curves.png"
 
 default_config = {
     "data": {
@@ -52,6 +60,7 @@ default_config = {
         "val_seed": 900000,
         "num_sources": [3, 4],
         "overlap": [0.15, 0.65],
+        "overlap_kind": "pixel",  # pixel | covisibility (gt/covisibility.npy, D2-Net's)
         "groups_per_target": 1,
         "features": {"type": "disk", "max_keypoints": 512, "resize_max": None},
         "max_keypoints": 256,  # per image in training and validation (best DISK scores)
@@ -66,6 +75,7 @@ default_config = {
         "correlation": True,
         "train_trunk": False,
         "train_confidence": True,  # CoMatcher's own confidence heads (the BCE term)
+        "layers": None,  # layers whose Source/Target Cross train (None: all; e.g. [-3, -2, -1])
     },
     "optim": {
         "lr": 3.0e-4,
@@ -274,7 +284,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     torch.manual_seed(tconf["seed"])
     rng = np.random.default_rng(tconf["seed"])
     model = build_model(mconf)
-    set_trainable(model, mconf["train_trunk"], mconf["train_confidence"])
+    set_trainable(model, mconf["train_trunk"], mconf["train_confidence"], mconf.get("layers"))
     model.to(device).train()
     optimizer = make_optimizer(model, oconf)
 
@@ -320,7 +330,8 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
         bar.set_postfix(loss=f"{window[-1]['total']:.3f}")
         if step % tconf["log_every"] == 0 or step == end:
             rec = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
-            gate = float(np.mean([b.gate.abs().mean().item() for b in model.source_cross]))
+            trained = [b for b in model.source_cross if b.gate.requires_grad]
+            gate = float(np.mean([b.gate.abs().mean().item() for b in trained] or [0.0]))
             _log(
                 log_path,
                 {
@@ -338,6 +349,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
             if metrics["score"] > best.get("score", -1.0):
                 best = {"step": step, "score": metrics["score"]}
                 export_weights(model, out_dir / BEST)
+            plot_log(log_path, out_dir / CURVES)
         if step % tconf["checkpoint_every"] == 0 or step == end:
             save_checkpoint(ckpt_path, model, optimizer, step, rng, conf, best)
     bar.close()
