@@ -498,13 +498,34 @@ def group(
     type=int,
     help="Stop after this many steps in total (resumable) [default: the configuration's steps].",
 )
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    help="Where to train [default: the configuration's train.device].",
+)
+@click.option(
+    "--batch-groups",
+    type=int,
+    help="Groups per step (e.g. 8 on a GPU) [default: the configuration's optim.batch_groups].",
+)
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @friendly_errors
-def train(config_path, restart, steps, quiet):
+def train(config_path, restart, steps, device, batch_groups, quiet):
     """Train CoMatcher's multi-view modules (resumes from its last checkpoint)."""
     from groupmatch.training.train import train as run
 
-    path = run(config_path, resume=not restart, stop_after=steps, progress=not quiet)
+    overrides: dict = {}
+    if device:
+        overrides["train"] = {"device": device}
+    if batch_groups:
+        overrides["optim"] = {"batch_groups": batch_groups}
+    path = run(
+        config_path,
+        resume=not restart,
+        overrides=overrides,
+        stop_after=steps,
+        progress=not quiet,
+    )
     click.echo(f"weights: {path}")
 
 

@@ -12,7 +12,7 @@ data:
   presets: [occluded, repetitive]
   textures: ../shared/datasets/textures
   val_texture_split: 240           # bsds500 photos [0, 240) train; the rest + misc validation
-  train_scenes: 12
+  train_scenes: 8
   train_seed: 2000
   val_scenes: 4
   val_seed: 920000
@@ -27,7 +27,7 @@ data:
   homography:
     size: [480, 320]
     views: 5
-    train_photos: 120
+    train_photos: 100
     val_photos: 20
     seed: 5000
 model:
@@ -47,6 +47,7 @@ optim:
   warmup: 50
   alpha: 1.0
   deep_supervision: true
+  batch_groups: 1                  # groups per step; --batch-groups 8 on a GPU
 train:
   out_dir: out/training/v2/run
   seed: 0

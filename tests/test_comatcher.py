@@ -625,3 +625,16 @@ def test_conf_checks():
         theta_schedule([0.1, 0.2, 0.3], 9)
     with pytest.raises(GroupmatchError, match="unknown CoMatcher options: gates"):
         CoMatcher(gates=1)
+
+
+def test_the_pipeline_default_runs_the_blocks_untrained_and_weights_loads_a_file():
+    from groupmatch.config import load_config
+    from groupmatch.models.weights import shipped_weight_path
+    from groupmatch.pipeline import make_comatcher
+
+    default = make_comatcher(load_config(None, {"device": "cpu"}))
+    blocks = [*default.source_cross, *default.target_cross]
+    assert all(not b.gate.any() for b in blocks) and default.conf["correlation"]
+    path = str(shipped_weight_path("comatcher_disk.pt"))
+    trained = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"weights": path}}))
+    assert all(b.gate.any() for b in trained.source_cross)

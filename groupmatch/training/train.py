@@ -87,6 +87,7 @@ default_config = {
         "min_lr_factor": 0.1,
         "alpha": 1.0,
         "deep_supervision": True,
+        "batch_groups": 1,  # groups per step (their gradients accumulate)
     },
     "train": {
         "out_dir": "out/training/run",
@@ -303,29 +304,33 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     window: list[dict] = []
     t0 = time.time()
     while step < end:
-        kind = kinds[int(rng.choice(len(kinds), p=share))] if len(kinds) > 1 else kinds[0]
-        scene, group = items[kind][int(rng.integers(len(items[kind])))]
-        data = group_batch(scene, group, conf["data"]["max_keypoints"])
-        data = {k: v.to(device) for k, v in data.items()}
         factor = lr_factor(step, steps, oconf["warmup"], oconf["min_lr_factor"])
         for g in optimizer.param_groups:
             g["lr"] = g["base_lr"] * factor
-        pred, layer_scores = forward_with_layers(model, data)
-        losses = comatcher_loss(
-            pred,
-            layer_scores,
-            data,
-            oconf["alpha"],
-            oconf["deep_supervision"],
-            model.conf["filter_threshold"],
-        )
         optimizer.zero_grad(set_to_none=True)
-        losses["total"].backward()
+        terms = []
+        batch = int(oconf.get("batch_groups", 1))
+        for _ in range(batch):  # gradients of the step's groups accumulate
+            kind = kinds[int(rng.choice(len(kinds), p=share))] if len(kinds) > 1 else kinds[0]
+            scene, group = items[kind][int(rng.integers(len(items[kind])))]
+            data = group_batch(scene, group, conf["data"]["max_keypoints"])
+            data = {k: v.to(device) for k, v in data.items()}
+            pred, layer_scores = forward_with_layers(model, data)
+            losses = comatcher_loss(
+                pred,
+                layer_scores,
+                data,
+                oconf["alpha"],
+                oconf["deep_supervision"],
+                model.conf["filter_threshold"],
+            )
+            (losses["total"] / batch).backward()
+            terms.append({k: float(losses[k].detach()) for k in ("total", "nll", "conf")})
         if oconf["grad_clip"]:
             torch.nn.utils.clip_grad_norm_(params, oconf["grad_clip"])
         optimizer.step()
         step += 1
-        window.append({k: float(losses[k].detach()) for k in ("total", "nll", "conf")})
+        window.append({k: float(np.mean([t[k] for t in terms])) for k in terms[0]})
         bar.update()
         bar.set_postfix(loss=f"{window[-1]['total']:.3f}")
         if step % tconf["log_every"] == 0 or step == end:
