@@ -219,7 +219,9 @@ def test_homography_groups_have_exact_labels_and_tracks(tmp_path):
             assert np.linalg.norm(p - kp[b][v]) < 3.0
     assert checked > 50
     # rebuilt from the cache, not recomputed
-    assert build_photo_scene(tmp_path / "s", tmp_path / "photo.png", 3, {}, hconf, features) == cache
+    assert (
+        build_photo_scene(tmp_path / "s", tmp_path / "photo.png", 3, {}, hconf, features) == cache
+    )
 
 
 def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
