@@ -21,7 +21,7 @@ data:
   overlap_kind: covisibility       # D2-Net co-visibility from depth, the pipeline's scale
   groups_per_target: 2
   features: {type: disk, max_keypoints: 1024, resize_max: null}
-  max_keypoints: 1024
+  max_keypoints: 512                # per image in training and validation (best DISK scores; CPU time)
   tracks: lightglue
   mix: {synthetic: 0.5, homography: 0.5}
   homography:
@@ -54,7 +54,7 @@ train:
   num_threads: 2
   checkpoint_every: 20
   val_every: 100
-  val_groups: 24
+  val_groups: 16                   # per kind
   log_every: 10
   log: log.jsonl
   device: cpu
