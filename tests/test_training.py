@@ -261,10 +261,46 @@ def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
     assert (tmp_path / "h" / BEST).is_file()
     assert cv2.imread(str(tmp_path / "h" / CURVES)).shape[0] > 100
     # both kinds of scene were built; the validation photo is not among the training ones
-    train_photo = torch.load(
-        tmp_path / "data" / "homography_train" / "0000" / "groups.pt", weights_only=True
-    )["photo"]
-    val_photo = torch.load(
-        tmp_path / "data" / "homography_val" / "0000" / "groups.pt", weights_only=True
-    )["photo"]
-    assert train_photo != val_photo
+    from groupmatch.training.data import load_scene
+
+    train_photo = load_scene(tmp_path / "data" / "homography_train" / "0000" / "groups.pt")
+    val_photo = load_scene(tmp_path / "data" / "homography_val" / "0000" / "groups.pt")
+    assert train_photo["photo"] != val_photo["photo"]
+
+
+def test_3d_groups_take_tracks_built_as_inference_builds_them(tmp_path):
+    from groupmatch.errors import GroupmatchError
+    from groupmatch.synthetic.geometry import project_keypoints_from_gt
+    from groupmatch.training.data import build_scene, load_scene
+    from groupmatch.training.train import load_config
+
+    conf = load_config(_tiny_config(tmp_path, "t"))["data"]
+    conf.update(size=[256, 192], tracks="lightglue", overlap_kind="covisibility")
+    conf["features"]["max_keypoints"] = 256
+    spec = {"name": "s", "seed": 4, "preset": "easy"}
+    scene = load_scene(build_scene(tmp_path / "s", spec, conf, None))
+    gt = load_ground_truth(tmp_path / "s")
+    links = correct = 0
+    for g in scene["groups"]:
+        ids = [t.numpy() for t in g["track_ids"]]
+        a, b = g["sources"][:2]
+        kp_a, kp_b = (scene["features"][k]["keypoints"].numpy() for k in (a, b))
+        for track in np.intersect1d(ids[0][ids[0] >= 0], ids[1][ids[1] >= 0]):
+            u, v = np.flatnonzero(ids[0] == track)[0], np.flatnonzero(ids[1] == track)[0]
+            proj, vis = project_keypoints_from_gt(
+                gt, scene["names"][a], scene["names"][b], kp_a[[u]]
+            )
+            links += 1
+            correct += bool(vis[0]) and np.linalg.norm(proj[0] - kp_b[v]) < 3.0
+    assert links > 20
+    assert correct / links > 0.8  # LightGlue tracks: mostly right
+    # and not the true matches' tracks that the default builds
+    exact = load_scene(build_scene(tmp_path / "e", spec, {**conf, "tracks": "true_matches"}, None))
+    assert [g["sources"] for g in exact["groups"]] == [g["sources"] for g in scene["groups"]]
+    assert any(
+        not torch.equal(x, y)
+        for ge, gl in zip(exact["groups"], scene["groups"], strict=True)
+        for x, y in zip(ge["track_ids"], gl["track_ids"], strict=True)
+    )
+    with pytest.raises(GroupmatchError, match="data.tracks must be"):
+        build_scene(tmp_path / "x", spec, {**conf, "tracks": "exact"}, None)

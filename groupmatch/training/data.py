@@ -19,6 +19,8 @@ from the true matches among the sources (exact and cheap, unlike LightGlue's tra
 
 from __future__ import annotations
 
+import functools
+import io
 import os
 from pathlib import Path
 
@@ -27,7 +29,7 @@ import torch
 
 from ..errors import GroupmatchError
 from ..features import extract
-from ..io import read_features
+from ..io import atomic_write, read_features
 from ..models.comatcher import group_inputs
 from ..synthetic import synthesize
 from ..synthetic.geometry import load_ground_truth, true_matches
@@ -144,6 +146,13 @@ def label_group(
     }
 
 
+def write_cache(data: dict, path: Path) -> Path:
+    """Save a label cache (tensors and plain containers) atomically."""
+    buffer = io.BytesIO()
+    torch.save(data, buffer)
+    return atomic_write(path, buffer.getvalue())
+
+
 def feature_record(f: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     """The tensors of an ``io.read_features`` dict that a label cache keeps."""
     keys = ("keypoints", "descriptors", "image_size", "scores")
@@ -153,21 +162,16 @@ def feature_record(f: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 def inference_tracks(feats: list[dict], K: np.ndarray):
     """``source_tracks`` for :func:`label_group` built as inference builds them (connecting's
     LightGlue, verification and score threshold), with the true intrinsics ``K``."""
-    import pycolmap
-
     from ..connecting import connect_group
     from ..matching import LightGlueMatcher
+    from .metrics import pinhole_camera
 
     matcher = LightGlueMatcher({}, device="cpu")
 
-    def camera(f):
-        w, h = (int(v) for v in f["image_size"])
-        params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
-        return pycolmap.Camera(model="PINHOLE", width=w, height=h, params=params)
-
     def source_tracks(sources: list[int]) -> list[np.ndarray]:
         members = [feats[s] for s in sources]
-        return connect_group(members, matcher, [camera(f) for f in members])[0]
+        cameras = [pinhole_camera(K, f["image_size"]) for f in members]
+        return connect_group(members, matcher, cameras)[0]
 
     return source_tracks
 
@@ -198,12 +202,10 @@ def build_scene(scene_dir: Path, spec: dict, conf: dict, textures: Path) -> Path
     groups = pick_groups(
         overlap, rng, tuple(conf["num_sources"]), tuple(conf["overlap"]), conf["groups_per_target"]
     )
-    pair_cache: dict[tuple[int, int], tuple] = {}
 
+    @functools.cache
     def labels(i, j):
-        if (i, j) not in pair_cache:
-            pair_cache[(i, j)] = _pair_labels(gt, names, depths, feats, i, j)
-        return pair_cache[(i, j)]
+        return _pair_labels(gt, names, depths, feats, i, j)
 
     source_tracks, mode = None, conf.get("tracks", "true_matches")
     if mode == "lightglue":
@@ -219,10 +221,7 @@ def build_scene(scene_dir: Path, spec: dict, conf: dict, textures: Path) -> Path
         "features": [feature_record(f) for f in feats],
         "groups": out_groups,
     }
-    tmp = cache.with_suffix(".tmp")
-    torch.save(data, tmp)
-    os.replace(tmp, cache)
-    return cache
+    return write_cache(data, cache)
 
 
 def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:

@@ -14,7 +14,7 @@ it too (OpenCV's warp puts pixel centres on integers, :func:`warp_view` shifts b
 
 from __future__ import annotations
 
-import os
+import functools
 from pathlib import Path
 
 import cv2
@@ -24,7 +24,7 @@ import torch
 from ..features import extract
 from ..io import read_features
 from ..synthetic.geometry import labels_from_projections
-from .data import CACHE, feature_record, label_group
+from .data import CACHE, feature_record, label_group, write_cache
 
 default_homography = {
     "size": [480, 320],  # view (width, height)
@@ -134,12 +134,10 @@ def build_photo_scene(
         cv2.imwrite(str(scene_dir / "images" / name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
     extract(scene_dir / "images", scene_dir / "features.h5", dict(features), names, progress=False)
     feats = [read_features(scene_dir / "features.h5", n) for n in names]
-    pair_cache: dict[tuple[int, int], tuple] = {}
 
+    @functools.cache
     def labels(i, j):
-        if (i, j) not in pair_cache:
-            pair_cache[(i, j)] = homography_labels(feats, Hs, photo_size, view_size, i, j)
-        return pair_cache[(i, j)]
+        return homography_labels(feats, Hs, photo_size, view_size, i, j)
 
     lo, hi = conf["num_sources"]
     groups = []
@@ -161,10 +159,7 @@ def build_photo_scene(
         "features": [feature_record(f) for f in feats],
         "groups": groups,
     }
-    tmp = cache.with_suffix(".tmp")
-    torch.save(data, tmp)
-    os.replace(tmp, cache)
-    return cache
+    return write_cache(data, cache)
 
 
 def homography_error(

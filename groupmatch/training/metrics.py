@@ -29,7 +29,8 @@ def _kept(x: np.ndarray, keep: np.ndarray | None) -> np.ndarray:
     return x if keep is None else x[keep]
 
 
-def _camera(K: np.ndarray, size: np.ndarray) -> pycolmap.Camera:
+def pinhole_camera(K: np.ndarray, size: np.ndarray) -> pycolmap.Camera:
+    """The PINHOLE camera of intrinsics K (3, 3) and image size (w, h)."""
     return pycolmap.Camera(
         model="PINHOLE",
         width=int(size[0]),
@@ -57,7 +58,7 @@ def relative_pose_error(
         return float("inf")
     opts = pycolmap.RANSACOptions()
     opts.random_seed, opts.max_error = seed, max_error
-    cam = _camera(K, size)
+    cam = pinhole_camera(K, size)
     est = pycolmap.estimate_essential_matrix(
         x0.astype(np.float64), x1.astype(np.float64), cam, cam, opts
     )
