@@ -14,14 +14,22 @@ LightGlue matcher. Repeats interleaved, medians reported; ``stop`` is the number
 - CoMatcher ``no correlation``: the same with the correlation off (then it is pairwise adaptive
   LightGlue in one pass);
 - CoMatcher ``gated``: adaptive with random non-zero gates, so Source and Target Cross run: the
-  cost of a trained model.
+  cost of a trained model; with ``--weights`` a trained multi-view file instead (its blocks, gates
+  and confidence heads).
+
+``--gate-layers`` adds a second table: the gated model with the blocks of only some layers kept
+(the others' gates set to zero, so inference skips them), e.g. ``--gate-layers 0-8 0-2 6-8 0,4,8``:
+what a model trained with ``model.layers`` (a subset of the layers carrying Source/Target Cross)
+costs.
 
     .venv/bin/python benchmarks/bench_comatcher_speed.py [--repeats 3] [--threads 1]
+        [--weights out/training/v2/run/comatcher_mv_best.pt] [--gate-layers 0-8 6-8]
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import time
 from pathlib import Path
@@ -34,7 +42,7 @@ from groupmatch.features import extract_image
 from groupmatch.features.disk import DISK
 from groupmatch.images import read_image
 from groupmatch.matching import LightGlueMatcher
-from groupmatch.models.comatcher import CoMatcher, group_inputs
+from groupmatch.models.comatcher import CoMatcher, group_inputs, load_comatcher
 from groupmatch.models.lightglue import LightGlue, pad_features
 
 SCENE = Path(__file__).parents[1].parent / "shared" / "datasets" / "fountain-P11"
@@ -55,6 +63,30 @@ def top(f: dict, n: int) -> dict:
     return {**f, "keypoints": f["keypoints"][keep], "descriptors": f["descriptors"][keep]}
 
 
+def parse_layers(spec: str, n_layers: int) -> list[int]:
+    """``"0-2"``, ``"0,4,8"`` or ``"all"`` -> layer indices."""
+    if spec == "all":
+        return list(range(n_layers))
+    layers = []
+    for part in spec.split(","):
+        lo, _, hi = part.partition("-")
+        layers += range(int(lo), int(hi or lo) + 1)
+    if not layers or min(layers) < 0 or max(layers) >= n_layers:
+        raise SystemExit(f"--gate-layers {spec!r}: layers must lie in 0-{n_layers - 1}")
+    return layers
+
+
+def keep_layers(model: CoMatcher, layers: list[int]) -> CoMatcher:
+    """A copy of ``model`` with Source/Target Cross only in ``layers`` (zero gates elsewhere)."""
+    model = copy.deepcopy(model)
+    with torch.no_grad():
+        for i, blocks in enumerate(zip(model.source_cross, model.target_cross, strict=True)):
+            if i not in layers:
+                for block in blocks:
+                    block.gate.zero_()
+    return model
+
+
 def pair_inputs(pairs: list[tuple[dict, dict]]) -> dict:
     data = {}
     for side in (0, 1):
@@ -69,6 +101,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (cores are shared)")
     parser.add_argument("--points", type=int, nargs="*", default=[1024, 2048])
     parser.add_argument("--sources", type=int, nargs="*", default=[3, 4], help="values of M")
+    parser.add_argument("--weights", help="multi-view file for the gated model (else random gates)")
+    parser.add_argument("--gate-layers", nargs="*", default=[], help="layer sets, e.g. 0-8 6-8")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     all_feats = extract([0, 1, 2, 3, 4], max(args.points))
@@ -77,13 +111,20 @@ def main() -> None:
     full = CoMatcher(NO_ADAPT).eval()
     untrained = CoMatcher().eval()
     uncorrelated = CoMatcher(correlation=False).eval()
-    gated = CoMatcher().eval()
-    torch.manual_seed(0)
-    with torch.no_grad():
-        for block in (*gated.source_cross, *gated.target_cross):
-            block.gate.copy_(0.2 * torch.rand_like(block.gate))
+    if args.weights:
+        gated = load_comatcher(mv_weights=args.weights)
+    else:
+        gated = CoMatcher().eval()
+        torch.manual_seed(0)
+        with torch.no_grad():
+            for block in (*gated.source_cross, *gated.target_cross):
+                block.gate.copy_(0.2 * torch.rand_like(block.gate))
+    n_layers = len(gated.source_cross)
+    subsets = {spec: keep_layers(gated, parse_layers(spec, n_layers)) for spec in args.gate_layers}
     pair_matcher = LightGlueMatcher({"batch_size": 8}, device="cpu")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {args.repeats} repeats")
+    print(f"gated model: {args.weights or 'random gates in [0, 0.2)'}")
+    subset_rows = []
     print(
         "| points | M | LightGlue full ms/pair | LightGlue adaptive ms/pair (stop) | "
         "CoMatcher full ms/pair | ratio | CoMatcher adaptive ms/pair (stop) | ratio | "
@@ -104,6 +145,10 @@ def main() -> None:
                 "adaptive": lambda group=group: [untrained(group)],
                 "no_correlation": lambda group=group: [uncorrelated(group)],
                 "gated": lambda group=group: [gated(group)],
+                **{
+                    f"layers {spec}": lambda group=group, model=model: [model(group)]
+                    for spec, model in subsets.items()
+                },
             }
             times = {k: [] for k in runs}
             stops = {}
@@ -125,6 +170,19 @@ def main() -> None:
                 stop = "" if key in ("full", "no_correlation") else f" ({stops[key]:.1f})"
                 cells += [f"{ms[key]:.0f}{stop}", f"{ms[key] / base:.2f}x"]
             print(f"| {n} | {m} | " + " | ".join(cells) + " |", flush=True)
+            for spec in subsets:
+                key = f"layers {spec}"
+                subset_rows.append(
+                    f"| {n} | {m} | {spec} | {base:.0f} | {ms[key]:.0f} ({stops[key]:.1f}) | "
+                    f"{ms[key] / base:.2f}x |"
+                )
+    if subset_rows:
+        print(
+            "\n| points | M | layers with blocks | LightGlue adaptive ms/pair | "
+            "CoMatcher gated ms/pair (stop) | ratio |"
+        )
+        print("|" + "---|" * 6)
+        print("\n".join(subset_rows))
 
 
 if __name__ == "__main__":

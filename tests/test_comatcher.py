@@ -602,6 +602,12 @@ def test_multiview_state_dict_round_trip(tmp_path):
     state["token_confidence.3.token.0.bias"] = torch.tensor([2.5])
     torch.save(state, path)
     assert CoMatcher(mv_weights=str(path)).token_confidence[3].token[0].bias.item() == 2.5
+    # own_confidence=False (the ablation) keeps LightGlue's heads but the file's blocks
+    ablated = CoMatcher(mv_weights=str(path), own_confidence=False)
+    lg_bias = ablated.lightglue.token_confidence[3].token[0].bias
+    assert torch.equal(ablated.token_confidence[3].token[0].bias, lg_bias)
+    assert lg_bias.item() != 2.5
+    assert torch.equal(ablated.source_cross[0].gate, torch.full((256,), 0.1))
     old = {k: v for k, v in state.items() if not k.startswith("token_confidence.")}
     torch.save(old, path)
     loaded = CoMatcher(mv_weights=str(path))

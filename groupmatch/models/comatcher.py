@@ -634,6 +634,8 @@ class CoMatcher(nn.Module):
         # or "lightglue" (LightGlue's confidence threshold of the head that scored the points)
         "theta": (0.8, 0.95),
         "confident_mates": False,  # correlation only borrows from more confident mates
+        # CoMatcher's own confidence heads from mv_weights; False keeps LightGlue's (an ablation)
+        "own_confidence": True,
         "depth_confidence": 0.95,  # adaptive depth in inference (as LightGlue's), -1 disables
         "width_confidence": 0.99,  # point pruning in inference (as LightGlue's), -1 disables
         "filter_threshold": 0.1,
@@ -676,6 +678,8 @@ class CoMatcher(nn.Module):
         self.token_confidence.load_state_dict(self.lightglue.token_confidence.state_dict())
         if conf["mv_weights"]:
             self.load_multiview_state_dict(load_state_dict(conf["mv_weights"]))
+        if not conf["own_confidence"]:
+            self.token_confidence.load_state_dict(self.lightglue.token_confidence.state_dict())
 
     def multiview_state_dict(self) -> dict[str, torch.Tensor]:
         """The new modules' parameters only (Source and Target Cross of every layer, and the

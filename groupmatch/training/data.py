@@ -146,8 +146,9 @@ def label_group(
     }
 
 
-def write_cache(data: dict, path: Path) -> Path:
-    """Save a label cache (tensors and plain containers) atomically."""
+def save_atomic(data: dict, path: Path) -> Path:
+    """``torch.save`` of tensors and plain containers (label caches, checkpoints, weights)
+    through ``io.atomic_write``: a failure leaves no half-written file."""
     buffer = io.BytesIO()
     torch.save(data, buffer)
     return atomic_write(path, buffer.getvalue())
@@ -221,7 +222,7 @@ def build_scene(scene_dir: Path, spec: dict, conf: dict, textures: Path) -> Path
         "features": [feature_record(f) for f in feats],
         "groups": out_groups,
     }
-    return write_cache(data, cache)
+    return save_atomic(data, cache)
 
 
 def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:

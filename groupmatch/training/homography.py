@@ -24,7 +24,7 @@ import torch
 from ..features import extract
 from ..io import read_features
 from ..synthetic.geometry import labels_from_projections
-from .data import CACHE, feature_record, label_group, write_cache
+from .data import CACHE, feature_record, label_group, save_atomic
 
 default_homography = {
     "size": [480, 320],  # view (width, height)
@@ -159,7 +159,7 @@ def build_photo_scene(
         "features": [feature_record(f) for f in feats],
         "groups": groups,
     }
-    return write_cache(data, cache)
+    return save_atomic(data, cache)
 
 
 def homography_error(

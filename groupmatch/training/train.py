@@ -24,7 +24,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
 import time
 from pathlib import Path
 
@@ -36,7 +35,7 @@ from tqdm import tqdm
 from ..errors import GroupmatchError
 from ..models.weights import select_device
 from .curves import plot_log
-from .data import build_homography_split, build_split, group_batch, load_scene
+from .data import build_homography_split, build_split, group_batch, load_scene, save_atomic
 from .losses import comatcher_loss
 from .metrics import evaluate_groups
 from .model import build_model, forward_with_layers, set_trainable, trainable_state_dict
@@ -162,9 +161,7 @@ def save_checkpoint(
         "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
         "config": conf,
     }
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    save_atomic(state, path)
 
 
 def load_checkpoint(path: Path, model, optimizer, rng) -> tuple[int, dict]:
@@ -187,10 +184,7 @@ def export_weights(model, path: Path) -> Path:
     """The multi-view modules in fp16 (loadable by ``CoMatcher(mv_weights=path)``)."""
     state = {k: v.detach().half().clone() for k, v in model.multiview_state_dict().items()}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-    return path
+    return save_atomic(state, path)
 
 
 def validate(
