@@ -359,8 +359,8 @@ def main() -> None:
         )
     print(
         f"\nsplit {args.split}, DISK {args.keypoints} points, RANSAC seeds {seeds}; CoMatcher "
-        "untrained (zero gates); stop: mean layers run per pass; Δ ± its standard error over "
-        "the pairs"
+        "rows as configured (untrained, zero gates, unless mv_weights names a file); stop: mean "
+        "layers run per pass; Δ ± its standard error over the pairs"
     )
     print(
         "| set | quads | method | AUC@5 | AUC@10 | AUC@20 | ΔAUC@5 vs LightGlue same depth | "

@@ -10,7 +10,10 @@ registered images, 3D points, mean track length, rotation error, AUC@5/10 and wa
 Methods: ``colmap`` (pycolmap extract_features + match_exhaustive + incremental_mapping) and
 ``FEATURES+MATCHER`` for groupmatch (e.g. ``sift+nn``, ``disk+nn``, ``disk+lightglue``,
 ``disk+comatcher``), with ``@NORM`` for the grouping's score norm (``disk+comatcher@degree``;
-default ``group``). All runs use the same known camera and seed.
+default ``group``). All runs use the same known camera and seed. ``--weights FILE`` gives the
+CoMatcher runs a multi-view file (``reconstruct --weights``); ``--suffix`` names their folders
+apart (``disk_comatcher_SUFFIX``), e.g. ``--methods disk+comatcher --reuse-features --weights
+out/training/v2/run_late/comatcher_mv_best.pt --suffix v2``.
 """
 
 from __future__ import annotations
@@ -123,6 +126,7 @@ def run_groupmatch(
     max_side: int,
     max_keypoints: int | None,
     features_from: Path | None,
+    weights: Path | None = None,
 ) -> dict:
     features, matcher = method.split("+")
     matcher, _, score_norm = matcher.partition("@")
@@ -131,7 +135,7 @@ def run_groupmatch(
         None,
         {
             "features": {"type": features, "resize_max": max_side, "max_keypoints": max_keypoints},
-            "matcher": {"type": matcher},
+            "matcher": {"type": matcher, "weights": str(weights) if weights else None},
             "camera": {"model": model, "params": params},
             "grouping": {"score_norm": score_norm or "group"},
         },
@@ -172,6 +176,8 @@ def main() -> None:
         action="store_true",
         help="Start from the features of an earlier run of this script (same settings!).",
     )
+    parser.add_argument("--weights", type=Path, help="multi-view file for the CoMatcher methods")
+    parser.add_argument("--suffix", help="appended to the CoMatcher methods' folder names")
     args = parser.parse_args()
 
     rows = []
@@ -189,6 +195,9 @@ def main() -> None:
                 features_of.setdefault(old.parent.name.split("_")[0], old)
         for method in args.methods:
             out = args.work / "runs" / scene / method.replace("+", "_").replace("@", "-")
+            comatcher = "+comatcher" in method
+            if comatcher and args.suffix:
+                out = out.with_name(f"{out.name}_{args.suffix}")
             start = time.perf_counter()
             if method == "colmap":
                 result = run_colmap(images, gt, out, args.max_side)
@@ -202,6 +211,7 @@ def main() -> None:
                     args.max_side,
                     args.max_keypoints,
                     features_of.get(kind),
+                    args.weights if comatcher else None,
                 )
                 features_of.setdefault(kind, out / "features.h5")
             wall = time.perf_counter() - start

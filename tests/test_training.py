@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints, true_matches
 from groupmatch.training.data import _remap, label_vectors
 from groupmatch.training.losses import assignment_nll, confidence_bce, confidence_targets
-from groupmatch.training.train import CHECKPOINT, lr_factor, train
+from groupmatch.training.train import CHECKPOINT, load_config, lr_factor, train
 
 
 def test_assignment_nll_exact_value():
@@ -304,3 +305,27 @@ def test_3d_groups_take_tracks_built_as_inference_builds_them(tmp_path):
     )
     with pytest.raises(GroupmatchError, match="data.tracks must be"):
         build_scene(tmp_path / "x", spec, {**conf, "tracks": "exact"}, None)
+
+
+def test_training_configs_load_and_name_no_absolute_path():
+    """Every shipped training config parses with the training defaults, and none of its paths
+    is absolute (they are relative to the project root, where the command runs)."""
+    root = Path(__file__).resolve().parents[1] / "configs"
+    paths = sorted(root.glob("train*.yaml"))
+    assert len(paths) >= 3
+
+    def strings(value):
+        if isinstance(value, dict):
+            return [s for v in value.values() for s in strings(v)]
+        if isinstance(value, list):
+            return [s for v in value for s in strings(v)]
+        return [value] if isinstance(value, str) else []
+
+    for path in paths:
+        conf = load_config(path)
+        assert conf["train"]["out_dir"] and conf["data"]["root"], path.name
+        absolute = [s for s in strings(conf) if s.startswith(("/", "~")) or s[1:3] == ":\\"]
+        assert not absolute, f"{path.name}: {absolute}"
+    late = load_config(root / "train_comatcher_v2_late.yaml")
+    assert late["model"]["layers"] == [6, 7, 8]
+    assert late["data"] == load_config(root / "train_comatcher_v2.yaml")["data"]  # shared data
