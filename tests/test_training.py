@@ -273,7 +273,6 @@ def test_3d_groups_take_tracks_built_as_inference_builds_them(tmp_path):
     from groupmatch.errors import GroupmatchError
     from groupmatch.synthetic.geometry import project_keypoints_from_gt
     from groupmatch.training.data import build_scene, load_scene
-    from groupmatch.training.train import load_config
 
     conf = load_config(_tiny_config(tmp_path, "t"))["data"]
     conf.update(size=[256, 192], tracks="lightglue", overlap_kind="covisibility")

@@ -677,9 +677,10 @@ class CoMatcher(nn.Module):
         self.token_confidence = nn.ModuleList([TokenConfidence(d) for _ in range(max(n - 1, 0))])
         self.token_confidence.load_state_dict(self.lightglue.token_confidence.state_dict())
         if conf["mv_weights"]:
-            self.load_multiview_state_dict(load_state_dict(conf["mv_weights"]))
-        if not conf["own_confidence"]:
-            self.token_confidence.load_state_dict(self.lightglue.token_confidence.state_dict())
+            state = load_state_dict(conf["mv_weights"])
+            if not conf["own_confidence"]:  # loaded as a file from before the heads
+                state = {k: v for k, v in state.items() if not k.startswith(OPTIONAL_PREFIXES)}
+            self.load_multiview_state_dict(state)
 
     def multiview_state_dict(self) -> dict[str, torch.Tensor]:
         """The new modules' parameters only (Source and Target Cross of every layer, and the
