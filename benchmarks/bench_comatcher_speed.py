@@ -17,6 +17,9 @@ LightGlue matcher. Repeats interleaved, medians reported; ``stop`` is the number
   cost of a trained model; with ``--weights`` a trained multi-view file instead (its blocks, gates
   and confidence heads).
 
+``--source-window K`` gives the gated model the local Source Cross (K points around each track
+mate, only tracked points updated; ``CoMatcher(source_window=K)``).
+
 ``--gate-layers`` adds a second table: the gated model with the blocks of only some layers kept
 (the others' gates set to zero, so inference skips them), e.g. ``--gate-layers 0-8 0-2 6-8 0,4,8``:
 what a model trained with ``model.layers`` (a subset of the layers carrying Source/Target Cross)
@@ -24,6 +27,7 @@ costs.
 
     .venv/bin/python benchmarks/bench_comatcher_speed.py [--repeats 3] [--threads 1]
         [--weights out/training/v2/run/comatcher_mv_best.pt] [--gate-layers 0-8 6-8]
+        [--source-window 1]
 """
 
 from __future__ import annotations
@@ -103,6 +107,12 @@ def main() -> None:
     parser.add_argument("--sources", type=int, nargs="*", default=[3, 4], help="values of M")
     parser.add_argument("--weights", help="multi-view file for the gated model (else random gates)")
     parser.add_argument("--gate-layers", nargs="*", default=[], help="layer sets, e.g. 0-8 6-8")
+    parser.add_argument(
+        "--source-window",
+        type=int,
+        default=0,
+        help="the gated model's local Source Cross (K points per mate; a file's own wins)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     all_feats = extract([0, 1, 2, 3, 4], max(args.points))
@@ -112,9 +122,9 @@ def main() -> None:
     untrained = CoMatcher().eval()
     uncorrelated = CoMatcher(correlation=False).eval()
     if args.weights:
-        gated = load_comatcher(mv_weights=args.weights)
+        gated = load_comatcher(mv_weights=args.weights, source_window=args.source_window)
     else:
-        gated = CoMatcher().eval()
+        gated = CoMatcher(source_window=args.source_window).eval()
         torch.manual_seed(0)
         with torch.no_grad():
             for block in (*gated.source_cross, *gated.target_cross):
@@ -123,7 +133,9 @@ def main() -> None:
     subsets = {spec: keep_layers(gated, parse_layers(spec, n_layers)) for spec in args.gate_layers}
     pair_matcher = LightGlueMatcher({"batch_size": 8}, device="cpu")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {args.repeats} repeats")
-    print(f"gated model: {args.weights or 'random gates in [0, 0.2)'}")
+    windows = sorted({int(b.window) for b in gated.source_cross})
+    gates = args.weights or "random gates in [0, 0.2)"
+    print(f"gated model: {gates}, Source Cross windows {windows}")
     subset_rows = []
     print(
         "| points | M | LightGlue full ms/pair | LightGlue adaptive ms/pair (stop) | "

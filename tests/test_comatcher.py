@@ -26,6 +26,7 @@ from groupmatch.models.comatcher import (
     match_group,
     match_group_matches0,
     mates_tensor,
+    nearest_points,
     theta_schedule,
 )
 from groupmatch.models.lightglue import LightGlue, apply_rotary, pad_features
@@ -494,6 +495,106 @@ def test_source_cross_geometric_constraint():
     # Rows with a mate change; source 1 has no mates, so its rows are the plain ones.
     assert (got[0, :6] - plain[0, :6]).abs().amax() > 1e-3
     torch.testing.assert_close(got[1], plain[1], atol=1e-6, rtol=0)
+
+
+def test_nearest_points_itself_first_and_padding():
+    kpts = torch.tensor([[[0.0, 0], [10, 0], [1, 0], [3, 0]]])
+    mask = torch.tensor([[True, True, True, False]])
+    # point 3 is padding: never a neighbour (its own row is never read)
+    assert nearest_points(kpts, mask, 3).tolist() == [[[0, 2, 1], [1, 2, 0], [2, 0, 1], [2, 0, 1]]]
+    # fewer real points than K: -1
+    assert nearest_points(kpts, mask, 4)[0, 0].tolist() == [0, 2, 1, -1]
+
+
+def test_source_cross_window_against_explicit_loops():
+    torch.manual_seed(0)
+    m, n, d, heads, k = 3, 12, 32, 4, 3
+    block = SourceCrossBlock(d, heads).eval()
+    lightglue = LightGlue(weights=False, descriptor_dim=d, num_heads=heads, n_layers=1)
+    x = torch.randn(m, n, d)
+    kpts = torch.rand(m, n, 2) * 100
+    enc = lightglue.posenc(kpts / 50 - 1)
+    mates = torch.full((m, m, n), -1)
+    mates[0, 1, :6] = torch.randperm(n)[:6]
+    mates[0, 2, 3:8] = torch.randperm(n)[:5]
+    mates[2, 0, 4:9] = torch.arange(5)
+    keys_ok = torch.ones(m, n, dtype=torch.bool)
+    keys_ok[1, 10:] = False  # e.g. pruned: no keys
+    neighbors = nearest_points(kpts, None, k)
+    dh = d // heads
+    with torch.no_grad():
+        for geometric in (True, False):
+            got = block.window_message(x, enc, mates, neighbors, geometric, mask=keys_ok)
+            q, kk, v = block.qkv(x)
+            rows = torch.nonzero((mates >= 0).any(1), as_tuple=True)
+            expected = []
+            for i, u in zip(*rows, strict=True):
+                logits, values = [], []
+                for j in range(m):
+                    w = int(mates[i, j, u])
+                    if j == i or w < 0:
+                        continue
+                    near = [int(z) for z in neighbors[j, w] if keys_ok[j, z]]
+                    qu, kj = q[i, :, u], kk[j][:, near]  # (H, Dh), (H, K, Dh)
+                    if geometric:
+                        qu = apply_rotary(enc[:, j, :, w], qu)
+                        kj = apply_rotary(enc[:, j, :, near], kj)
+                    logits.append(torch.einsum("hd,hkd->hk", qu, kj) / dh**0.5)
+                    values.append(v[j][:, near])
+                logits, values = torch.cat(logits, 1), torch.cat(values, 1)  # one softmax
+                out = torch.einsum("hk,hkd->hd", logits.softmax(-1), values)
+                expected.append(out.flatten() if logits.shape[1] else torch.zeros(d))
+            expected = block.out_proj(torch.stack(expected))
+            torch.testing.assert_close(got, expected, atol=1e-5, rtol=0)
+        # forward: only tracked points change; mate-less source 1 and untracked points stay
+        with torch.no_grad():
+            block.gate.fill_(0.5)
+        out = block(x, enc, None, mates, True, None, neighbors)
+        tracked = (mates >= 0).any(1)
+        assert torch.equal(out[~tracked], x[~tracked])
+        assert (out[tracked] - x[tracked]).abs().amax(1).min() > 1e-4
+        # an inactive source is not updated
+        active = torch.tensor([False, True, True])
+        out = block(x, enc, None, mates, True, active, neighbors)
+        assert torch.equal(out[0], x[0]) and not torch.equal(out[2], x[2])
+
+
+def test_comatcher_with_source_window_runs_blocks_and_trains(group):
+    data = group_inputs(group["target"], group["sources"], group["tracks"])
+    windowed = CoMatcher(source_window=8, **NO_ADAPT).eval()
+    full = copy.deepcopy(windowed)
+    for block in full.source_cross:
+        block.window.fill_(0)
+    set_gates(windowed, 0.3)
+    set_gates(full, 0.3)
+    got, paper = run(windowed, data), run(full, data)
+    untrained = run(CoMatcher(source_window=8, **NO_ADAPT).eval(), data)
+
+    def differ(a, b):  # padded rows are -inf in both
+        return float((a["log_assignment"] - b["log_assignment"]).nan_to_num(0).abs().amax())
+
+    assert differ(got, untrained) > 1e-3 and differ(got, paper) > 1e-3
+    # adaptive depth and width pruning run with it too
+    adaptive = copy.deepcopy(windowed)
+    adaptive.conf.update(depth_confidence=0.95, width_confidence=0.99)
+    assert run(adaptive, data)["matches0"].shape == got["matches0"].shape
+    # gradients reach the block's parameters
+    model = CoMatcher(source_window=8, gate_init=0.1, **NO_ADAPT).train()
+    model(data)["log_assignment"].nan_to_num(neginf=0).sum().backward()
+    grad = model.source_cross[0].to_qkv.weight.grad
+    assert grad is not None and grad.abs().sum() > 0
+    with pytest.raises(GroupmatchError, match="source_window"):
+        CoMatcher(source_window=-1)
+
+
+def test_source_window_travels_with_the_weights(tmp_path):
+    path = tmp_path / "mv.pt"
+    state = CoMatcher(source_window=1).multiview_state_dict()
+    torch.save(state, path)
+    assert [int(b.window) for b in CoMatcher(mv_weights=path).source_cross] == [1] * 9
+    # a file from before the windows keeps the model's own (the paper's full attention)
+    torch.save({k: v for k, v in state.items() if not k.endswith(".window")}, path)
+    assert [int(b.window) for b in CoMatcher(mv_weights=path).source_cross] == [0] * 9
 
 
 def test_multiview_blocks_and_correlation_change_the_output(group):

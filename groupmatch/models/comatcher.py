@@ -9,7 +9,10 @@ copied). Each of the L layers is:
 2. **Source Cross** (:class:`SourceCrossBlock`): every source point attends to all points of each
    other source, one softmax per other view, averaged uniformly over the other views that have
    keypoints; with ``geometric`` the logit is ``(R(p_w) q_u) . (R(p_v) k_v)`` where ``p_w`` is u's
-   track mate in that view (rotary encodings of that view), plain ``q_u . k_v`` without a mate;
+   track mate in that view (rotary encodings of that view), plain ``q_u . k_v`` without a mate.
+   With ``source_window`` K > 0 (not the paper's; linear instead of quadratic in N) a point
+   attends, in one softmax, only to the K points around each of its mates (K = 1: to its mates),
+   and only tracked points are updated;
 3. **Target Cross** (:class:`TargetCrossBlock`): each target point, in the copy of source i,
    attends to the same point in the other copies, by feature similarity;
 4. LightGlue's ``CrossBlock`` between each source and its target copy, both ways; with
@@ -91,6 +94,7 @@ MULTIVIEW_PREFIXES = ("source_cross.", "target_cross.", "token_confidence.")
 # Multi-view files from before CoMatcher had its own confidence heads lack these keys: the heads
 # then keep their initialisation (LightGlue's).
 OPTIONAL_PREFIXES = ("token_confidence.",)
+WINDOW_SUFFIX = ".window"  # SourceCrossBlock's form, recorded in the weights file
 
 
 def theta_schedule(theta: Sequence[float], n_layers: int) -> list[float]:
@@ -161,11 +165,20 @@ class _GatedBlock(nn.Module):
 class SourceCrossBlock(_GatedBlock):
     """Attention from every source to every other source, with the track-mate constraint.
 
+    ``window`` (a buffer, saved with the weights): 0 for attention over all points of the other
+    views (the paper's), K > 0 for the local form over K points around each mate
+    (:meth:`window_message`), which CoMatcher's forward selects.
+
     ``forward(x, encoding, mask, mates, geometric=True, active=None)``: x (M, N, D), encoding
     (2, M, 1, N, Dh) (LightGlue's rotary encoding of each source), mask (M, N) bool or None,
     mates (M, M, N) long, ``active`` (M,) bool or None (all): only active sources are updated
     (inactive ones still serve as keys).
     """
+
+    def __init__(self, dim: int, heads: int, gate_init: float = 0.0, flash: bool = False,
+                 window: int = 0):  # fmt: skip
+        super().__init__(dim, heads, gate_init, flash)
+        self.register_buffer("window", torch.tensor(int(window)))
 
     def message(
         self,
@@ -254,6 +267,52 @@ class SourceCrossBlock(_GatedBlock):
             out = out.scatter(2, idx, torch.where(real, res, out.gather(2, idx)))
         return out
 
+    def window_message(
+        self,
+        x: torch.Tensor,
+        encoding: torch.Tensor,
+        mates: torch.Tensor,
+        neighbors: torch.Tensor,
+        geometric: bool = True,
+        rows: tuple[torch.Tensor, torch.Tensor] | None = None,
+        mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Local Source Cross: messages (R, D) to the R points ``rows`` = (views, points) (all
+        points with a mate when None); ``mask`` (M, N) bool: the points that may serve as keys.
+
+        Point u of source i attends only to the K points of ``neighbors`` (M, N, K) long (-1:
+        none) around its mate w in each other view: one softmax over those (M - 1) K keys (with
+        K = 1, attention over u's mates). With ``geometric`` the logit is
+        ``(R(p_w) q_u) . (R(p_v) k_v)``, as in :meth:`message`. The cost is linear in N, where
+        :meth:`message` is quadratic; a row without a key gets a zero message.
+        """
+        if rows is None:
+            rows = torch.nonzero((mates >= 0).any(1), as_tuple=True)
+        ii, uu = rows
+        q, k, v = self.qkv(x)  # (M, H, N, Dh)
+        h, dh = q.shape[1], q.shape[-1]
+        w = mates[ii, :, uu]  # (R, M): u's mate in each view, -1 for none
+        views = torch.arange(x.shape[0], device=x.device)[None].expand_as(w)
+        has = (w >= 0) & (views != ii[:, None])
+        w = w.clamp(min=0)
+        idx = neighbors[views, w]  # (R, M, K)
+        valid = (idx >= 0) & has[..., None]
+        idx = idx.clamp(min=0)
+        vj = views[..., None].expand_as(idx)
+        if mask is not None:
+            valid &= mask[vj, idx]
+        qu = q[ii, :, uu][:, None]  # (R, 1, H, Dh)
+        if geometric:
+            enc = encoding[:, :, 0]  # (2, M, N, Dh)
+            qu = apply_rotary(enc[:, views, w][:, :, :, None], qu)  # (R, M, H, Dh) by mate
+            k = apply_rotary(encoding, k)
+        keys = k.transpose(1, 2)[vj, idx]  # (R, M, K, H, Dh)
+        logits = torch.einsum("rmhd,rmkhd->rhmk", qu.expand(-1, w.shape[1], -1, -1), keys)
+        logits = (logits * self.head_dim**-0.5).masked_fill(~valid[:, None], -float("inf"))
+        probs = logits.flatten(2).softmax(-1).nan_to_num().view_as(logits)  # no key: zeros
+        out = torch.einsum("rhmk,rmkhd->rhd", probs, v.transpose(1, 2)[vj, idx])
+        return self.out_proj(out.reshape(-1, h * dh))
+
     def forward(
         self,
         x: torch.Tensor,
@@ -262,9 +321,40 @@ class SourceCrossBlock(_GatedBlock):
         mates: torch.Tensor,
         geometric: bool = True,
         active: torch.Tensor | None = None,
+        neighbors: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        message = self.message(x, encoding, mask, mates, geometric, active)
-        return self.update_rows(x, message, active)
+        """With ``neighbors`` (M, N, K), the local form (:meth:`window_message`): only the points
+        with a mate (of the active sources) are updated."""
+        if neighbors is None:
+            message = self.message(x, encoding, mask, mates, geometric, active)
+            return self.update_rows(x, message, active)
+        tracked = (mates >= 0).any(1)
+        if mask is not None:
+            tracked &= mask
+        if active is not None:
+            tracked &= active[:, None]
+        rows = torch.nonzero(tracked, as_tuple=True)
+        if rows[0].numel() == 0:
+            return x
+        message = self.window_message(x, encoding, mates, neighbors, geometric, rows, mask)
+        out = x.clone()
+        out[rows] = self.update(x[rows], message)
+        return out
+
+
+def nearest_points(keypoints: torch.Tensor, mask: torch.Tensor | None, k: int) -> torch.Tensor:
+    """The k nearest points of each point in its own image, itself first: (M, N, 2), mask (M, N)
+    bool or None -> (M, N, k) long, -1 where an image has fewer than k real points."""
+    m, n, _ = keypoints.shape
+    if k == 1:  # itself
+        itself = torch.arange(n, device=keypoints.device).expand(m, n)[..., None]
+        return itself if mask is None else itself.masked_fill(~mask[..., None], -1)
+    dist = torch.cdist(keypoints.float(), keypoints.float())
+    if mask is not None:
+        dist = dist.masked_fill(~mask[:, None, :], float("inf"))
+    k = min(k, n)
+    near, idx = dist.topk(k, dim=-1, largest=False)
+    return idx.masked_fill(torch.isinf(near), -1)
 
 
 class TargetCrossBlock(_GatedBlock):
@@ -629,6 +719,10 @@ class CoMatcher(nn.Module):
         "mv_weights": None,  # checkpoint of the multi-view modules only (multiview_state_dict)
         "multiview": True,  # Source Cross and Target Cross
         "geometric": True,  # track-mate constraint in Source Cross
+        # Source Cross over all points of the other views (0, the paper's), or, K > 0, over the
+        # K points nearest each track mate only, updating tracked points only (linear cost);
+        # a multi-view file that records its windows overrides this
+        "source_window": 0,
         "correlation": True,  # multi-view feature correlation in the two-view cross-attention
         # Per-layer correlation threshold: (start, end) linear over layers 1..L-1, L-1 values,
         # or "lightglue" (LightGlue's confidence threshold of the head that scored the points)
@@ -651,6 +745,11 @@ class CoMatcher(nn.Module):
         if unknown:
             raise GroupmatchError(f"unknown CoMatcher options: {', '.join(sorted(unknown))}")
         self.conf = conf = {**self.default_conf, **user}
+        window = conf["source_window"]
+        if isinstance(window, bool) or not isinstance(window, int) or window < 0:
+            raise GroupmatchError(
+                f"source_window must be 0 (all points) or a number of points K > 0, got {window!r}"
+            )
         self.lightglue = LightGlue(
             weights=conf["weights"],
             depth_confidence=-1,
@@ -666,7 +765,7 @@ class CoMatcher(nn.Module):
             self.theta = theta_schedule(conf["theta"], n) if n > 0 else []
         gate = conf["gate_init"]
         self.source_cross = nn.ModuleList(
-            [SourceCrossBlock(d, h, gate, conf["flash"]) for _ in range(n)]
+            [SourceCrossBlock(d, h, gate, conf["flash"], window) for _ in range(n)]
         )
         self.target_cross = nn.ModuleList(
             [TargetCrossBlock(d, h, gate, conf["flash"]) for _ in range(n)]
@@ -693,6 +792,8 @@ class CoMatcher(nn.Module):
         missing, unexpected = expected - set(state), set(state) - expected
         if not any(k.startswith(OPTIONAL_PREFIXES) for k in state):
             missing = {k for k in missing if not k.startswith(OPTIONAL_PREFIXES)}
+        # files from before the local Source Cross: the model's windows (source_window) stay
+        missing = {k for k in missing if not k.endswith(WINDOW_SUFFIX)}
         if missing or unexpected:
             raise GroupmatchError(
                 "multi-view weights do not fit this CoMatcher: "
@@ -776,6 +877,9 @@ class CoMatcher(nn.Module):
         prune = self.width_pruning()
         prune_min = lg.pruning_min_kpts(device)
         geometric = self.conf["geometric"]
+        windows = [int(b.window) for b in self.source_cross]
+        window = max(windows, default=0)
+        neighbors = nearest_points(kpts_s, mask_s, window) if multiview and window > 0 else None
         # Pairs still running (None: all). A pair that has stopped keeps its features, which the
         # others still see through Source Cross, Target Cross and the correlation.
         active: torch.Tensor | None = None
@@ -809,7 +913,8 @@ class CoMatcher(nn.Module):
             if run_sc or run_tc:
                 x_s, x_t = ks.put(x_s, active, xs), kt.put(x_t, active, xt)
                 if run_sc:
-                    x_s = sc(x_s, enc_s, keep_s, mates, geometric, active)
+                    near = neighbors[..., : windows[i]] if windows[i] else None
+                    x_s = sc(x_s, enc_s, keep_s, mates, geometric, active, near)
                 if run_tc:
                     x_t = tc(x_t, active, keep_t)
                 xs, xt = ks.take(x_s, active), kt.take(x_t, active)
@@ -1189,5 +1294,6 @@ __all__ = [
     "match_group",
     "match_group_matches0",
     "mates_tensor",
+    "nearest_points",
     "theta_schedule",
 ]

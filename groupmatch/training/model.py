@@ -14,7 +14,15 @@ from torch import nn
 
 from ..models.comatcher import CoMatcher
 
-MODEL_KEYS = ("multiview", "geometric", "correlation", "theta", "filter_threshold", "flash")
+MODEL_KEYS = (
+    "multiview",
+    "geometric",
+    "correlation",
+    "theta",
+    "source_window",
+    "filter_threshold",
+    "flash",
+)
 
 
 def build_model(conf: dict) -> CoMatcher:

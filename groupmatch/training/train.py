@@ -75,6 +75,7 @@ default_config = {
         "train_trunk": False,
         "train_confidence": True,  # CoMatcher's own confidence heads (the BCE term)
         "layers": None,  # layers whose Source/Target Cross train (None: all; e.g. [-3, -2, -1])
+        "source_window": 0,  # 0: Source Cross over all points (the paper's); K: K around each mate
     },
     "optim": {
         "lr": 3.0e-4,
@@ -182,7 +183,10 @@ def load_checkpoint(path: Path, model, optimizer, rng) -> tuple[int, dict]:
 
 def export_weights(model, path: Path) -> Path:
     """The multi-view modules in fp16 (loadable by ``CoMatcher(mv_weights=path)``)."""
-    state = {k: v.detach().half().clone() for k, v in model.multiview_state_dict().items()}
+    state = {
+        k: (v.detach().half() if v.is_floating_point() else v.detach()).clone()
+        for k, v in model.multiview_state_dict().items()
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     return save_atomic(state, path)
 
