@@ -5,7 +5,7 @@
 # The data of train_comatcher_v2.yaml (data.root is shared): homography groups of real photos
 # mixed with 3D synthetic groups at 640x480 whose intra-group tracks are built as inference
 # builds them; CoMatcher's own confidence heads trained by the BCE. Its own run folder, and a
-# schedule of 1500 steps (about 1 h on 2 CPU cores). Resumable: rerun the same command.
+# schedule of 1500 steps (about 70 min on 2 CPU cores). Resumable: rerun the same command.
 #   groupmatch train --config configs/train_comatcher_v2_window.yaml       # CPU
 #   groupmatch train --config configs/train_comatcher_v2_window.yaml --device cuda
 # Relative paths are relative to the current directory (the project root).
