@@ -152,9 +152,10 @@ class _GatedBlock(nn.Module):
         return x + self.gate * self.ffn(torch.cat([x, message], -1))
 
     def update_rows(
-        self, x: torch.Tensor, message: torch.Tensor, active: torch.Tensor | None
+        self, x: torch.Tensor, message: torch.Tensor, active: torch.Tensor | tuple | None
     ) -> torch.Tensor:
-        """:meth:`update` of the ``active`` (M,) rows of x (M, ...) only, given their messages."""
+        """:meth:`update` of the ``active`` rows of x (M, ...) only, given their messages:
+        ``active`` (M,) bool (whole sources) or a tuple of index tensors (single points)."""
         if active is None:
             return self.update(x, message)
         out = x.clone()
@@ -337,9 +338,7 @@ class SourceCrossBlock(_GatedBlock):
         if rows[0].numel() == 0:
             return x
         message = self.window_message(x, encoding, mates, neighbors, geometric, rows, mask)
-        out = x.clone()
-        out[rows] = self.update(x[rows], message)
-        return out
+        return self.update_rows(x, message, rows)
 
 
 def nearest_points(keypoints: torch.Tensor, mask: torch.Tensor | None, k: int) -> torch.Tensor:
