@@ -150,8 +150,8 @@ RESIZE_HELP = "Longest image side for feature extraction, in pixels."
 @click.option(
     "--weights",
     help="Another checkpoint: LightGlue's, or CoMatcher's multi-view blocks, e.g. the trained "
-    "groupmatch/weights/comatcher_disk.pt [default: DISK-LightGlue; CoMatcher's blocks "
-    "untrained].",
+    "groupmatch/weights/comatcher_disk.pt (for repeated structure) [default: DISK-LightGlue; "
+    "CoMatcher's blocks untrained].",
 )
 @click.option("--quiet", is_flag=True, help="No progress bars, warnings and errors only.")
 @click.option("--verbose", is_flag=True, help="Debug messages too.")

@@ -325,8 +325,9 @@ def matched_by(summary: dict) -> str:
 def make_comatcher(config: Config):
     """CoMatcher with ``--weights`` as its multi-view modules; without, the modules untrained
     (zero gates: LightGlue's trunk with CoMatcher's multi-view correlation). The trained file
-    that ships (``groupmatch/weights/comatcher_disk.pt``) loses to LightGlue at 2048 keypoints
-    (docs/MODEL_CARD.md), so it is no default until weights that beat LightGlue replace it."""
+    that ships (``groupmatch/weights/comatcher_disk.pt``) wins on repeated structure but is
+    slightly behind LightGlue on the real benchmark scenes (docs/MODEL_CARD.md), so it is no
+    default."""
     from .models.comatcher import load_comatcher
     from .models.weights import select_device
 

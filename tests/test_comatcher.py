@@ -597,6 +597,34 @@ def test_source_window_travels_with_the_weights(tmp_path):
     assert [int(b.window) for b in CoMatcher(mv_weights=path).source_cross] == [0] * 9
 
 
+def test_compact_weights_hold_only_the_layers_whose_blocks_act(tmp_path, group):
+    torch.manual_seed(0)
+    model = CoMatcher(source_window=1, gate_init=0.0).eval()
+    with torch.no_grad():
+        for i in (1, 2):
+            model.source_cross[i].gate.normal_(0, 0.3)
+        model.target_cross[2].gate.normal_(0, 0.3)  # a layer is kept if either block acts
+    state = model.multiview_state_dict(compact=True)
+    assert state["multiview_layers"].tolist() == [1, 2]
+    layers = {int(k.split(".")[1]) for k in state if k.startswith(("source_", "target_"))}
+    assert layers == {1, 2} and any(k.startswith("token_confidence.") for k in state)
+    path = tmp_path / "mv.pt"
+    torch.save(state, path)
+    # a model whose other layers act (random gates) gets them zeroed: the file has no blocks there
+    loaded = CoMatcher(mv_weights=path, gate_init=0.2).eval()
+    assert [bool(b.gate.any()) for b in loaded.source_cross] == [False, True, True] + [False] * 6
+    assert [bool(b.gate.any()) for b in loaded.target_cross] == [False, False, True] + [False] * 6
+    data = group_inputs(group["target"], group["sources"], group["tracks"])
+    assert torch.equal(run(loaded, data)["matches0"], run(model, data)["matches0"])
+    # a layer missing from a file that lists it, or a layer the model lacks: errors
+    torch.save({k: v for k, v in state.items() if not k.startswith("target_cross.1.")}, path)
+    with pytest.raises(GroupmatchError, match="missing"):
+        CoMatcher(mv_weights=path)
+    torch.save({**state, "multiview_layers": torch.tensor([1, 9])}, path)
+    with pytest.raises(GroupmatchError, match="list layers"):
+        CoMatcher(mv_weights=path)
+
+
 def test_multiview_blocks_and_correlation_change_the_output(group):
     data = group_inputs(group["target"], group["sources"], group["tracks"])
     base = run(CoMatcher({"correlation": False, **FULL}).eval(), data)
@@ -744,4 +772,70 @@ def test_the_pipeline_default_runs_the_blocks_untrained_and_weights_loads_a_file
     assert all(not b.gate.any() for b in blocks) and default.conf["correlation"]
     path = str(shipped_weight_path("comatcher_disk.pt"))
     trained = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"weights": path}}))
-    assert all(b.gate.any() for b in trained.source_cross)
+    # the shipped file (version 2, docs/MODEL_CARD.md): blocks in layers 1-2, the local Source
+    # Cross over track mates, and CoMatcher's own trained confidence heads
+    acting = [i for i, b in enumerate(trained.source_cross) if b.gate.any()]
+    assert acting == [1, 2] and all(trained.target_cross[i].gate.any() for i in acting)
+    assert [int(trained.source_cross[i].window) for i in acting] == [1, 1]
+    own, lg = trained.token_confidence[1], trained.lightglue.token_confidence[1]
+    assert not torch.equal(own.token[0].weight, lg.token[0].weight)
+
+
+def test_shipped_weights_beat_lightglue_on_a_repetitive_group(tmp_path):
+    """The shipped file on a repetitive synthetic scene (identical textured objects), with
+    intra-group tracks from LightGlue as the pipeline builds them: far more of its matches are
+    right than LightGlue's; untrained, CoMatcher is LightGlue (so a file that silently did not
+    load would fail here)."""
+    from groupmatch.features import extract_image
+    from groupmatch.features.disk import DISK
+    from groupmatch.images import read_image
+    from groupmatch.models.lightglue import match_pair
+    from groupmatch.models.weights import shipped_weight_path
+    from groupmatch.synthetic import synthesize
+    from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints
+
+    synthesize(tmp_path, num_images=4, seed=7, preset="repetitive", size=(640, 480))
+    gt = load_ground_truth(tmp_path)
+    names = sorted(p.name for p in (tmp_path / "images").iterdir())
+    extractor = DISK({"max_keypoints": 512}, device="cpu")
+    feats = [extract_image(extractor, read_image(tmp_path / "images" / n), None) for n in names]
+    target, sources = 1, [0, 2, 3]
+    tracks, _ = connect_group([feats[s] for s in sources], LightGlueMatcher({}, device="cpu"))
+
+    def correct_and_total(per_source: list[np.ndarray]) -> tuple[int, int]:
+        g1 = gt[names[target]]
+        correct = 0
+        for s, m in zip(sources, per_source, strict=True):
+            g0 = gt[names[s]]
+            x0, x1 = feats[s]["keypoints"][m[:, 0]], feats[target]["keypoints"][m[:, 1]]
+            proj, visible = project_keypoints(
+                x0,
+                g0["depth"](),
+                g0["K"],
+                g0["R"],
+                g0["t"],
+                g1["K"],
+                g1["R"],
+                g1["t"],
+                g1["depth"](),
+            )
+            correct += int((visible & (np.linalg.norm(proj - x1, axis=1) < 3)).sum())
+        return correct, sum(len(m) for m in per_source)
+
+    def comatcher(**conf) -> tuple[int, int]:
+        model = CoMatcher(**conf).eval()
+        out = match_group(model, feats[target], [feats[s] for s in sources], tracks)
+        return correct_and_total([m for m, _ in out])
+
+    lg = correct_and_total(
+        [match_pair(LightGlue().eval(), feats[s], feats[target])[0] for s in sources]
+    )
+    trained = comatcher(mv_weights=shipped_weight_path("comatcher_disk.pt"))
+    untrained = comatcher()
+    precision = {
+        k: 100 * c / t
+        for k, (c, t) in {"lg": lg, "trained": trained, "untrained": untrained}.items()
+    }
+    assert lg[1] > 300 and precision["lg"] < 30  # the repetition fools pairwise matching
+    assert precision["trained"] > precision["lg"] + 25 and trained[0] > 2 * lg[0]
+    assert abs(precision["untrained"] - precision["lg"]) < 3

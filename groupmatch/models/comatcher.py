@@ -95,6 +95,17 @@ MULTIVIEW_PREFIXES = ("source_cross.", "target_cross.", "token_confidence.")
 # then keep their initialisation (LightGlue's).
 OPTIONAL_PREFIXES = ("token_confidence.",)
 WINDOW_SUFFIX = ".window"  # SourceCrossBlock's form, recorded in the weights file
+# Compact files (multiview_state_dict(compact=True)) hold only the layers whose blocks act, and
+# list them under this key; the other layers' blocks get zero gates (they are skipped).
+LAYERS_KEY = "multiview_layers"
+BLOCK_PREFIXES = ("source_cross.", "target_cross.")
+
+
+def _block_layer(key: str) -> int | None:
+    """The layer of a Source/Target Cross key (``source_cross.3.gate`` -> 3), else None."""
+    if not key.startswith(BLOCK_PREFIXES):
+        return None
+    return int(key.split(".")[1])
 
 
 def theta_schedule(theta: Sequence[float], n_layers: int) -> list[float]:
@@ -780,14 +791,37 @@ class CoMatcher(nn.Module):
                 state = {k: v for k, v in state.items() if not k.startswith(OPTIONAL_PREFIXES)}
             self.load_multiview_state_dict(state)
 
-    def multiview_state_dict(self) -> dict[str, torch.Tensor]:
+    def multiview_state_dict(self, compact: bool = False) -> dict[str, torch.Tensor]:
         """The new modules' parameters only (Source and Target Cross of every layer, and the
-        confidence heads)."""
-        return {k: v for k, v in self.state_dict().items() if k.startswith(MULTIVIEW_PREFIXES)}
+        confidence heads). ``compact`` leaves out the layers whose two blocks have all-zero
+        gates (they change nothing) and lists the kept layers under ``LAYERS_KEY``."""
+        state = {k: v for k, v in self.state_dict().items() if k.startswith(MULTIVIEW_PREFIXES)}
+        if not compact:
+            return state
+        kept = [
+            i
+            for i, (sc, tc) in enumerate(zip(self.source_cross, self.target_cross, strict=True))
+            if sc.gate.any() or tc.gate.any()
+        ]
+        state = {k: v for k, v in state.items() if _block_layer(k) in (None, *kept)}
+        state[LAYERS_KEY] = torch.tensor(kept, dtype=torch.long)
+        return state
 
     def load_multiview_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Load :meth:`multiview_state_dict` output on top of the LightGlue weights (strict)."""
+        """Load :meth:`multiview_state_dict` output on top of the LightGlue weights (strict).
+        A compact file's absent layers get zero gates."""
+        state = dict(state)
+        n = len(self.source_cross)
+        layers = state.pop(LAYERS_KEY, None)
+        if layers is not None:
+            layers = [int(i) for i in layers.reshape(-1)]
+            if any(not 0 <= i < n for i in layers):
+                raise GroupmatchError(
+                    f"multi-view weights list layers {layers}, but this CoMatcher has {n}"
+                )
         expected = set(self.multiview_state_dict())
+        if layers is not None:
+            expected = {k for k in expected if _block_layer(k) in (None, *layers)}
         missing, unexpected = expected - set(state), set(state) - expected
         if not any(k.startswith(OPTIONAL_PREFIXES) for k in state):
             missing = {k for k in missing if not k.startswith(OPTIONAL_PREFIXES)}
@@ -806,6 +840,11 @@ class CoMatcher(nn.Module):
                 f"expected {tuple(own[bad[0]].shape)}"
             )
         self.load_state_dict(state, strict=False)
+        if layers is not None:
+            with torch.no_grad():
+                for i in set(range(n)) - set(layers):
+                    self.source_cross[i].gate.zero_()
+                    self.target_cross[i].gate.zero_()
 
     @staticmethod
     def _unbatch_target(t: torch.Tensor, dims: int) -> torch.Tensor:

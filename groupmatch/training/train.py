@@ -182,10 +182,11 @@ def load_checkpoint(path: Path, model, optimizer, rng) -> tuple[int, dict]:
 
 
 def export_weights(model, path: Path) -> Path:
-    """The multi-view modules in fp16 (loadable by ``CoMatcher(mv_weights=path)``)."""
+    """The multi-view modules in fp16 (loadable by ``CoMatcher(mv_weights=path)``), without
+    the layers whose blocks have zero gates (``multiview_state_dict(compact=True)``)."""
     state = {
         k: (v.detach().half() if v.is_floating_point() else v.detach()).clone()
-        for k, v in model.multiview_state_dict().items()
+        for k, v in model.multiview_state_dict(compact=True).items()
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     return save_atomic(state, path)
