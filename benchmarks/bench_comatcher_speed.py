@@ -19,6 +19,8 @@ LightGlue matcher. Repeats interleaved, medians reported; ``stop`` is the number
 
 ``--source-window K`` gives the gated model the local Source Cross (K points around each track
 mate, only tracked points updated; ``CoMatcher(source_window=K)``).
+``--depth-confidence D`` gives the gated model another adaptive depth threshold (deeper passes
+for D above 0.95).
 
 ``--gate-layers`` adds a second table: the gated model with the blocks of only some layers kept
 (the others' gates set to zero, so inference skips them), e.g. ``--gate-layers 0-8 0-2 6-8 0,4,8``:
@@ -27,7 +29,7 @@ costs.
 
     .venv/bin/python benchmarks/bench_comatcher_speed.py [--repeats 3] [--threads 1]
         [--weights out/training/v2/run/comatcher_mv_best.pt] [--gate-layers 0-8 6-8]
-        [--source-window 1]
+        [--source-window 1] [--depth-confidence 0.98]
 """
 
 from __future__ import annotations
@@ -113,6 +115,12 @@ def main() -> None:
         default=0,
         help="the gated model's local Source Cross (K points per mate; a file's own wins)",
     )
+    parser.add_argument(
+        "--depth-confidence",
+        type=float,
+        default=None,
+        help="the gated model's adaptive depth threshold [default: CoMatcher's, 0.95]",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     all_feats = extract([0, 1, 2, 3, 4], max(args.points))
@@ -121,10 +129,11 @@ def main() -> None:
     full = CoMatcher(NO_ADAPT).eval()
     untrained = CoMatcher().eval()
     uncorrelated = CoMatcher(correlation=False).eval()
+    depth = {} if args.depth_confidence is None else {"depth_confidence": args.depth_confidence}
     if args.weights:
-        gated = load_comatcher(mv_weights=args.weights, source_window=args.source_window)
+        gated = load_comatcher(mv_weights=args.weights, source_window=args.source_window, **depth)
     else:
-        gated = CoMatcher(source_window=args.source_window).eval()
+        gated = CoMatcher(source_window=args.source_window, **depth).eval()
         torch.manual_seed(0)
         with torch.no_grad():
             for block in (*gated.source_cross, *gated.target_cross):

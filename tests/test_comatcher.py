@@ -623,6 +623,13 @@ def test_compact_weights_hold_only_the_layers_whose_blocks_act(tmp_path, group):
     torch.save({**state, "multiview_layers": torch.tensor([1, 9])}, path)
     with pytest.raises(GroupmatchError, match="list layers"):
         CoMatcher(mv_weights=path)
+    # the depth threshold chosen for the file's heads travels with it; an explicit one wins
+    assert state["multiview_depth_confidence"].item() == pytest.approx(0.95)
+    deeper = CoMatcher(source_window=1, gate_init=0.0, depth_confidence=0.98)
+    deeper.load_state_dict(model.state_dict())
+    torch.save(deeper.multiview_state_dict(compact=True), path)
+    assert CoMatcher(mv_weights=path).conf["depth_confidence"] == pytest.approx(0.98)
+    assert CoMatcher(mv_weights=path, depth_confidence=0.9).conf["depth_confidence"] == 0.9
 
 
 def test_multiview_blocks_and_correlation_change_the_output(group):
@@ -779,6 +786,8 @@ def test_the_pipeline_default_runs_the_blocks_untrained_and_weights_loads_a_file
     assert [int(trained.source_cross[i].window) for i in acting] == [1, 1]
     own, lg = trained.token_confidence[1], trained.lightglue.token_confidence[1]
     assert not torch.equal(own.token[0].weight, lg.token[0].weight)
+    # its adaptive-depth threshold, chosen on the quadruplets' tuning split (docs/MODEL_CARD.md)
+    assert trained.conf["depth_confidence"] == 0.98 and default.conf["depth_confidence"] == 0.95
 
 
 def test_shipped_weights_beat_lightglue_on_a_repetitive_group(tmp_path):

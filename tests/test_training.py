@@ -137,10 +137,11 @@ def test_training_resumes_to_the_same_weights(tmp_path):
     assert any(a["model"][k].abs().sum() > 0 for k in a["model"] if k.endswith(".gate"))
     wa, wb = torch.load(straight, weights_only=True), torch.load(resumed, weights_only=True)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
-    floats = {k: v for k, v in wa.items() if not k.endswith((".window", "multiview_layers"))}
-    assert all(v.dtype == torch.float16 for v in floats.values())
+    settings = (".window", "multiview_layers", "multiview_depth_confidence")
+    assert all(v.dtype == torch.float16 for k, v in wa.items() if not k.endswith(settings))
     # the export holds the layers whose blocks act (compact): here all, since all trained
     assert wa["multiview_layers"].tolist() == list(range(9))
+    assert wa["multiview_depth_confidence"].item() == pytest.approx(0.95)
     assert all(int(v) == 0 for k, v in wa.items() if k.endswith(".window"))  # the paper's form
     steps = [r["step"] for r in map(yaml.safe_load, (tmp_path / "b" / "log.jsonl").open())]
     assert steps == [1, 2, 3]

@@ -98,6 +98,9 @@ WINDOW_SUFFIX = ".window"  # SourceCrossBlock's form, recorded in the weights fi
 # Compact files (multiview_state_dict(compact=True)) hold only the layers whose blocks act, and
 # list them under this key; the other layers' blocks get zero gates (they are skipped).
 LAYERS_KEY = "multiview_layers"
+# Compact files also record the adaptive-depth threshold chosen for their confidence heads; it
+# applies unless depth_confidence is given explicitly.
+DEPTH_KEY = "multiview_depth_confidence"
 BLOCK_PREFIXES = ("source_cross.", "target_cross.")
 
 
@@ -740,7 +743,9 @@ class CoMatcher(nn.Module):
         "confident_mates": False,  # correlation only borrows from more confident mates
         # CoMatcher's own confidence heads from mv_weights; False keeps LightGlue's (an ablation)
         "own_confidence": True,
-        "depth_confidence": 0.95,  # adaptive depth in inference (as LightGlue's), -1 disables
+        # adaptive depth in inference (as LightGlue's), -1 disables; a compact multi-view file
+        # records the value chosen for its confidence heads, used unless this is given
+        "depth_confidence": 0.95,
         "width_confidence": 0.99,  # point pruning in inference (as LightGlue's), -1 disables
         "filter_threshold": 0.1,
         "gate_init": 0.0,
@@ -755,6 +760,7 @@ class CoMatcher(nn.Module):
         if unknown:
             raise GroupmatchError(f"unknown CoMatcher options: {', '.join(sorted(unknown))}")
         self.conf = conf = {**self.default_conf, **user}
+        self._given = set(user)  # options set explicitly: a weights file does not override them
         window = conf["source_window"]
         if isinstance(window, bool) or not isinstance(window, int) or window < 0:
             raise GroupmatchError(
@@ -805,6 +811,7 @@ class CoMatcher(nn.Module):
         ]
         state = {k: v for k, v in state.items() if _block_layer(k) in (None, *kept)}
         state[LAYERS_KEY] = torch.tensor(kept, dtype=torch.long)
+        state[DEPTH_KEY] = torch.tensor(float(self.conf["depth_confidence"]), dtype=torch.float64)
         return state
 
     def load_multiview_state_dict(self, state: dict[str, torch.Tensor]) -> None:
@@ -812,6 +819,9 @@ class CoMatcher(nn.Module):
         A compact file's absent layers get zero gates."""
         state = dict(state)
         n = len(self.source_cross)
+        depth = state.pop(DEPTH_KEY, None)
+        if depth is not None and "depth_confidence" not in self._given:
+            self.conf["depth_confidence"] = float(depth)
         layers = state.pop(LAYERS_KEY, None)
         if layers is not None:
             layers = [int(i) for i in layers.reshape(-1)]

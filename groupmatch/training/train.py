@@ -183,9 +183,16 @@ def load_checkpoint(path: Path, model, optimizer, rng) -> tuple[int, dict]:
 
 def export_weights(model, path: Path) -> Path:
     """The multi-view modules in fp16 (loadable by ``CoMatcher(mv_weights=path)``), without
-    the layers whose blocks have zero gates (``multiview_state_dict(compact=True)``)."""
+    the layers whose blocks have zero gates (``multiview_state_dict(compact=True)``); the
+    recorded settings (layers, depth threshold) stay as they are."""
+    from ..models.comatcher import MULTIVIEW_PREFIXES
+
     state = {
-        k: (v.detach().half() if v.is_floating_point() else v.detach()).clone()
+        k: (
+            v.detach().half()
+            if v.is_floating_point() and k.startswith(MULTIVIEW_PREFIXES)
+            else v.detach()
+        ).clone()
         for k, v in model.multiview_state_dict(compact=True).items()
     }
     path.parent.mkdir(parents=True, exist_ok=True)
