@@ -800,7 +800,8 @@ class CoMatcher(nn.Module):
     def multiview_state_dict(self, compact: bool = False) -> dict[str, torch.Tensor]:
         """The new modules' parameters only (Source and Target Cross of every layer, and the
         confidence heads). ``compact`` leaves out the layers whose two blocks have all-zero
-        gates (they change nothing) and lists the kept layers under ``LAYERS_KEY``."""
+        gates (they change nothing), lists the kept layers under ``LAYERS_KEY`` and records
+        ``depth_confidence`` under ``DEPTH_KEY``."""
         state = {k: v for k, v in self.state_dict().items() if k.startswith(MULTIVIEW_PREFIXES)}
         if not compact:
             return state
@@ -816,7 +817,8 @@ class CoMatcher(nn.Module):
 
     def load_multiview_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Load :meth:`multiview_state_dict` output on top of the LightGlue weights (strict).
-        A compact file's absent layers get zero gates."""
+        A compact file's absent layers get zero gates, and its depth threshold applies unless
+        ``depth_confidence`` was given."""
         state = dict(state)
         n = len(self.source_cross)
         depth = state.pop(DEPTH_KEY, None)
