@@ -90,10 +90,11 @@ from .lightglue import (
 )
 from .weights import load_state_dict
 
-MULTIVIEW_PREFIXES = ("source_cross.", "target_cross.", "token_confidence.")
+BLOCK_PREFIXES = ("source_cross.", "target_cross.")  # one block of each per layer
 # Multi-view files from before CoMatcher had its own confidence heads lack these keys: the heads
 # then keep their initialisation (LightGlue's).
 OPTIONAL_PREFIXES = ("token_confidence.",)
+MULTIVIEW_PREFIXES = BLOCK_PREFIXES + OPTIONAL_PREFIXES
 WINDOW_SUFFIX = ".window"  # SourceCrossBlock's form, recorded in the weights file
 # Compact files (multiview_state_dict(compact=True)) hold only the layers whose blocks act, and
 # list them under this key; the other layers' blocks get zero gates (they are skipped).
@@ -101,7 +102,6 @@ LAYERS_KEY = "multiview_layers"
 # Compact files also record the adaptive-depth threshold chosen for their confidence heads; it
 # applies unless depth_confidence is given explicitly.
 DEPTH_KEY = "multiview_depth_confidence"
-BLOCK_PREFIXES = ("source_cross.", "target_cross.")
 
 
 def _block_layer(key: str) -> int | None:
@@ -810,7 +810,8 @@ class CoMatcher(nn.Module):
             for i, (sc, tc) in enumerate(zip(self.source_cross, self.target_cross, strict=True))
             if sc.gate.any() or tc.gate.any()
         ]
-        state = {k: v for k, v in state.items() if _block_layer(k) in (None, *kept)}
+        keep = {None, *kept}
+        state = {k: v for k, v in state.items() if _block_layer(k) in keep}
         state[LAYERS_KEY] = torch.tensor(kept, dtype=torch.long)
         state[DEPTH_KEY] = torch.tensor(float(self.conf["depth_confidence"]), dtype=torch.float64)
         return state
@@ -833,7 +834,8 @@ class CoMatcher(nn.Module):
                 )
         expected = set(self.multiview_state_dict())
         if layers is not None:
-            expected = {k for k in expected if _block_layer(k) in (None, *layers)}
+            keep = {None, *layers}
+            expected = {k for k in expected if _block_layer(k) in keep}
         missing, unexpected = expected - set(state), set(state) - expected
         if not any(k.startswith(OPTIONAL_PREFIXES) for k in state):
             missing = {k for k in missing if not k.startswith(OPTIONAL_PREFIXES)}

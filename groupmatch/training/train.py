@@ -33,6 +33,7 @@ import yaml
 from tqdm import tqdm
 
 from ..errors import GroupmatchError
+from ..models.comatcher import MULTIVIEW_PREFIXES
 from ..models.weights import select_device
 from .curves import plot_log
 from .data import build_homography_split, build_split, group_batch, load_scene, save_atomic
@@ -185,8 +186,6 @@ def export_weights(model, path: Path) -> Path:
     """The multi-view modules in fp16 (loadable by ``CoMatcher(mv_weights=path)``), without
     the layers whose blocks have zero gates (``multiview_state_dict(compact=True)``); the
     recorded settings (layers, depth threshold) stay as they are."""
-    from ..models.comatcher import MULTIVIEW_PREFIXES
-
     state = {
         k: (
             v.detach().half()
