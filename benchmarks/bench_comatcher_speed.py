@@ -25,7 +25,8 @@ for D above 0.95).
 ``--gate-layers`` adds a second table: the gated model with the blocks of only some layers kept
 (the others' gates set to zero, so inference skips them), e.g. ``--gate-layers 0-8 0-2 6-8 0,4,8``:
 what a model trained with ``model.layers`` (a subset of the layers carrying Source/Target Cross)
-costs.
+costs. Further ``--weights`` files are timed in the same table, in the same interleaved
+repeats (with ``--depth-confidence`` when given, else each file's own threshold).
 
     .venv/bin/python benchmarks/bench_comatcher_speed.py [--repeats 3] [--threads 1]
         [--weights out/training/v2/run/comatcher_mv_best.pt] [--gate-layers 0-8 6-8]
@@ -107,7 +108,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (cores are shared)")
     parser.add_argument("--points", type=int, nargs="*", default=[1024, 2048])
     parser.add_argument("--sources", type=int, nargs="*", default=[3, 4], help="values of M")
-    parser.add_argument("--weights", help="multi-view file for the gated model (else random gates)")
+    parser.add_argument(
+        "--weights",
+        nargs="*",
+        default=[],
+        help="multi-view files: the first is the gated model (else random gates), the others go "
+        "into the second table",
+    )
     parser.add_argument("--gate-layers", nargs="*", default=[], help="layer sets, e.g. 0-8 6-8")
     parser.add_argument(
         "--source-window",
@@ -131,7 +138,8 @@ def main() -> None:
     uncorrelated = CoMatcher(correlation=False).eval()
     depth = {} if args.depth_confidence is None else {"depth_confidence": args.depth_confidence}
     if args.weights:
-        gated = load_comatcher(mv_weights=args.weights, source_window=args.source_window, **depth)
+        first = args.weights[0]
+        gated = load_comatcher(mv_weights=first, source_window=args.source_window, **depth)
     else:
         gated = CoMatcher(source_window=args.source_window, **depth).eval()
         torch.manual_seed(0)
@@ -139,11 +147,16 @@ def main() -> None:
             for block in (*gated.source_cross, *gated.target_cross):
                 block.gate.copy_(0.2 * torch.rand_like(block.gate))
     n_layers = len(gated.source_cross)
-    subsets = {spec: keep_layers(gated, parse_layers(spec, n_layers)) for spec in args.gate_layers}
+    subsets = {
+        f"layers {spec}": keep_layers(gated, parse_layers(spec, n_layers))
+        for spec in args.gate_layers
+    }
+    for path in args.weights[1:]:
+        subsets[path] = load_comatcher(mv_weights=path, **depth)
     pair_matcher = LightGlueMatcher({"batch_size": 8}, device="cpu")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {args.repeats} repeats")
     windows = sorted({int(b.window) for b in gated.source_cross})
-    gates = args.weights or "random gates in [0, 0.2)"
+    gates = args.weights[0] if args.weights else "random gates in [0, 0.2)"
     print(f"gated model: {gates}, Source Cross windows {windows}")
     subset_rows = []
     print(
@@ -167,8 +180,8 @@ def main() -> None:
                 "no_correlation": lambda group=group: [uncorrelated(group)],
                 "gated": lambda group=group: [gated(group)],
                 **{
-                    f"layers {spec}": lambda group=group, model=model: [model(group)]
-                    for spec, model in subsets.items()
+                    label: lambda group=group, model=model: [model(group)]
+                    for label, model in subsets.items()
                 },
             }
             times = {k: [] for k in runs}
@@ -191,16 +204,15 @@ def main() -> None:
                 stop = "" if key in ("full", "no_correlation") else f" ({stops[key]:.1f})"
                 cells += [f"{ms[key]:.0f}{stop}", f"{ms[key] / base:.2f}x"]
             print(f"| {n} | {m} | " + " | ".join(cells) + " |", flush=True)
-            for spec in subsets:
-                key = f"layers {spec}"
+            for key in subsets:
                 subset_rows.append(
-                    f"| {n} | {m} | {spec} | {base:.0f} | {ms[key]:.0f} ({stops[key]:.1f}) | "
+                    f"| {n} | {m} | {key} | {base:.0f} | {ms[key]:.0f} ({stops[key]:.1f}) | "
                     f"{ms[key] / base:.2f}x |"
                 )
     if subset_rows:
         print(
-            "\n| points | M | layers with blocks | LightGlue adaptive ms/pair | "
-            "CoMatcher gated ms/pair (stop) | ratio |"
+            "\n| points | M | model (blocks kept, or a file) | LightGlue adaptive ms/pair | "
+            "CoMatcher ms/pair (stop) | ratio |"
         )
         print("|" + "---|" * 6)
         print("\n".join(subset_rows))
