@@ -149,9 +149,9 @@ RESIZE_HELP = "Longest image side for feature extraction, in pixels."
 @click.option("--overwrite", is_flag=True, help="Replace groupmatch's files in OUT and start over.")
 @click.option(
     "--weights",
-    help="Another checkpoint: LightGlue's, or CoMatcher's multi-view blocks, e.g. the trained "
-    "groupmatch/weights/comatcher_disk.pt (for repeated structure) [default: DISK-LightGlue; "
-    "CoMatcher's blocks untrained].",
+    help="Another checkpoint: LightGlue's, or CoMatcher's multi-view blocks; 'untrained' for "
+    "CoMatcher's blocks with zero gates [default: DISK-LightGlue; for CoMatcher's blocks the "
+    "trained groupmatch/weights/comatcher_disk.pt].",
 )
 @click.option("--quiet", is_flag=True, help="No progress bars, warnings and errors only.")
 @click.option("--verbose", is_flag=True, help="Debug messages too.")
@@ -182,7 +182,7 @@ def reconstruct(
     verbose,
 ):
     """Reconstruct the photos in IMAGES into OUT (resumes a stopped run)."""
-    from groupmatch.config import load_config
+    from groupmatch.config import UNTRAINED, load_config
     from groupmatch.pipeline import matched_by
     from groupmatch.pipeline import reconstruct as run
 
@@ -192,7 +192,7 @@ def reconstruct(
         pairs_file = str(Path(pairs_file).resolve())
     if image_list is not None:
         image_list = str(Path(image_list).resolve())
-    if weights is not None:
+    if weights is not None and weights != UNTRAINED:
         weights = str(Path(weights).resolve())
     if names_path is not None and overlap_path is None:
         raise GroupmatchError("--names lists the rows of --overlap: pass --overlap O.npy too")

@@ -17,6 +17,7 @@ grouping:
 matcher:
   type: comatcher
   filter_threshold: 0.1
+  weights: null  # CoMatcher: the trained file that ships (docs/MODEL_CARD.md); untrained: zero gates
 connecting:
   min_track_score: 0.5  # verified matches scoring less do not join intra-group tracks
 verification:

@@ -4,6 +4,8 @@
 # adaptive (docs/MODEL_CARD.md#speed). With random gates, layer 2 alone cost 1.13-1.19x
 # (benchmarks/bench_comatcher_speed.py --source-window 1 --gate-layers 2). Same data (data.root
 # is shared) and schedule; its own run folder. Resumable: rerun the same command.
+# Result (1500 steps, 60 min): its heads made passes deeper, so it cost more than the shipped
+# file, and it was behind it on the tuning split: not shipped (docs/MODEL_CARD.md).
 #   groupmatch train --config configs/train_comatcher_v2_window_l2.yaml       # CPU
 #   groupmatch train --config configs/train_comatcher_v2_window_l2.yaml --device cuda
 # Relative paths are relative to the current directory (the project root).

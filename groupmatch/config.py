@@ -19,6 +19,11 @@ from .errors import GroupmatchError
 
 # Each extractor's keypoints per image when features.max_keypoints is None (its default_conf).
 DEFAULT_MAX_KEYPOINTS = {"disk": 2048, "sift": 8192}
+# The checkpoints this project trained and ships, and the CoMatcher file the pipeline loads when
+# matcher.weights is None (docs/MODEL_CARD.md); matcher.weights "untrained" loads none.
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+COMATCHER_WEIGHTS = "comatcher_disk.pt"
+UNTRAINED = "untrained"
 
 
 @dataclass
@@ -52,7 +57,8 @@ class MatcherConfig:
     type: str = "comatcher"  # comatcher | lightglue | nn
     ratio_test: float | None = None  # nn: Lowe's ratio; None means 0.8 for SIFT, off for DISK
     filter_threshold: float = 0.1  # learned matchers: minimum match score
-    weights: str | None = None  # another checkpoint (CoMatcher: None, its blocks untrained)
+    # another checkpoint; CoMatcher: None, the trained file that ships; "untrained", zero gates
+    weights: str | None = None
     batch_size: int = 8
 
 
@@ -180,6 +186,11 @@ def validate(config: Config, source: str) -> Config:
     mk = config.features.max_keypoints
     need(mk is None or mk >= 1, "features.max_keypoints", "at least 1 (or null)")
     need(config.features.resize_max >= 64, "features.resize_max", "at least 64")
+    need(
+        config.matcher.weights != UNTRAINED or config.matcher.type == "comatcher",
+        "matcher.weights",
+        f"a file with matcher.type {config.matcher.type} ({UNTRAINED!r} is for comatcher)",
+    )
     need(config.matcher.batch_size >= 1, "matcher.batch_size", "at least 1")
     need(0 <= config.matcher.filter_threshold < 1, "matcher.filter_threshold", "in [0, 1)")
     ratio = config.matcher.ratio_test
@@ -193,6 +204,14 @@ def validate(config: Config, source: str) -> Config:
     cpus = config.executor.num_cpus
     need(cpus is None or cpus >= 1, "executor.num_cpus", "at least 1 (or null)")
     return config
+
+
+def comatcher_weights(weights: str | None) -> Path | None:
+    """The multi-view file the pipeline's CoMatcher loads for ``matcher.weights``: the trained
+    file that ships for None, none (zero gates) for ``"untrained"``, else the given file."""
+    if weights == UNTRAINED:
+        return None
+    return WEIGHTS_DIR / COMATCHER_WEIGHTS if weights is None else Path(weights)
 
 
 def _get(config: Config, dotted: str):

@@ -20,7 +20,15 @@ from pathlib import Path
 import numpy as np
 
 from .colmap_db import build_database, cameras_by_name, check_camera, parse_camera
-from .config import Config, load_config, read_saved_config, save_config
+from .config import (
+    COMATCHER_WEIGHTS,
+    UNTRAINED,
+    Config,
+    comatcher_weights,
+    load_config,
+    read_saved_config,
+    save_config,
+)
 from .errors import GroupmatchError
 from .features import extract
 from .images import first_image_size, list_images
@@ -323,16 +331,16 @@ def matched_by(summary: dict) -> str:
 
 
 def make_comatcher(config: Config):
-    """CoMatcher with ``--weights`` as its multi-view modules; without, the modules untrained
-    (zero gates: LightGlue's trunk with CoMatcher's multi-view correlation). The trained file
-    that ships (``groupmatch/weights/comatcher_disk.pt``) wins on repeated structure but is
-    slightly behind LightGlue on the real benchmark scenes (docs/MODEL_CARD.md), so it is no
-    default."""
+    """CoMatcher with the multi-view modules of ``matcher.weights``: by default the trained file
+    that ships (``groupmatch/weights/comatcher_disk.pt``, docs/MODEL_CARD.md); ``"untrained"``
+    for zero gates (LightGlue's trunk with CoMatcher's multi-view correlation)."""
     from .models.comatcher import load_comatcher
-    from .models.weights import select_device
+    from .models.weights import select_device, shipped_weight_path
 
+    weights = config.matcher.weights
+    path = shipped_weight_path(COMATCHER_WEIGHTS) if weights is None else comatcher_weights(weights)
     return load_comatcher(
-        mv_weights=config.matcher.weights,
+        mv_weights=path,
         device=select_device(config.device),
         filter_threshold=config.matcher.filter_threshold,
     )
@@ -342,18 +350,22 @@ def check_weights(config: Config) -> None:
     """Open ``--weights`` (``torch.load(weights_only=True)``) and check its layout by building,
     on the CPU, the model that takes it: before any stage runs, not after hours of features."""
     path = config.matcher.weights
-    if not path or config.matcher.type == "nn":
+    comatcher = config.matcher.type == "comatcher"
+    if config.matcher.type == "nn" or path == UNTRAINED or not (path or comatcher):
         return
     cpu = replace(config, device="cpu")
+    if path is None:  # the shipped file: its own error says to reinstall
+        make_comatcher(cpu)
+        return
     try:
-        if config.matcher.type == "comatcher":
+        if comatcher:
             make_comatcher(cpu)
         else:
             make_pairwise_matcher(cpu)
     except GroupmatchError as exc:
         if str(path) in str(exc):
             raise
-        kind = "CoMatcher's multi-view" if config.matcher.type == "comatcher" else "LightGlue's"
+        kind = "CoMatcher's multi-view" if comatcher else "LightGlue's"
         raise GroupmatchError(
             f"--weights {path}: {exc}: pass a checkpoint of {kind} weights"
         ) from None

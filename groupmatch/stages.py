@@ -17,7 +17,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from .config import diff_configs
+from .config import comatcher_weights, diff_configs
 from .errors import GroupmatchError
 from .io import atomic_write, remove_outputs
 
@@ -98,12 +98,16 @@ def stage_settings(config: dict, images: list[str] | None = None) -> dict[str, d
         PIPELINE_GROUPING_SOURCE,
     )
     connecting = _pick(config, "matcher", "connecting", "camera", "verification.max_error", "seed")
+    matcher = dict(config["matcher"])
+    weights = comatcher_weights(matcher["weights"]) if comatcher else matcher["weights"]
+    if weights is not None:  # the file's content: a retrained file is matched again
+        matcher["weights_sha1"] = file_digest(weights)
     return {
         "features": _pick(config, "features"),
         "overlap": overlap,
         "grouping": grouping if comatcher else None,
         "connecting": connecting if comatcher else None,
-        "matching": _pick(config, "matcher"),
+        "matching": {"matcher": matcher},
         "verification": _pick(config, "verification", "camera", "seed"),
         "mapping": _pick(config, "mapping", "camera", "seed"),
     }

@@ -265,6 +265,18 @@ def test_weights_are_checked_before_any_stage(tmp_path, sample_fountain, matcher
     assert not (tmp_path / "out").exists()  # before the features, not after them
 
 
+def test_untrained_weights_with_lightglue(tmp_path, sample_fountain):
+    out = tmp_path / "out"
+    args = ["--matcher", "lightglue", "--weights", "untrained"]
+    result = run("reconstruct", sample_fountain / "images", out, *args)
+    assert result.exit_code == 2
+    assert _last_line(result) == (
+        "error: command line: matcher.weights must be a file with matcher.type lightglue "
+        "('untrained' is for comatcher), got 'untrained'"
+    )
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(
     "flag, value, key", [("--min-overlap", 5, "pairs.min_overlap"), ("--top-k", 0, "pairs.top_k")]
 )

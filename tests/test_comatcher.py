@@ -769,16 +769,12 @@ def test_conf_checks():
         CoMatcher(gates=1)
 
 
-def test_the_pipeline_default_runs_the_blocks_untrained_and_weights_loads_a_file():
-    from groupmatch.config import load_config
+def test_the_pipeline_default_loads_the_shipped_file_and_untrained_zeroes_the_gates():
+    from groupmatch.config import UNTRAINED, load_config
     from groupmatch.models.weights import shipped_weight_path
     from groupmatch.pipeline import make_comatcher
 
-    default = make_comatcher(load_config(None, {"device": "cpu"}))
-    blocks = [*default.source_cross, *default.target_cross]
-    assert all(not b.gate.any() for b in blocks) and default.conf["correlation"]
-    path = str(shipped_weight_path("comatcher_disk.pt"))
-    trained = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"weights": path}}))
+    trained = make_comatcher(load_config(None, {"device": "cpu"}))
     # the shipped file (version 2, docs/MODEL_CARD.md): blocks in layers 1-2, the local Source
     # Cross over track mates, and CoMatcher's own trained confidence heads
     acting = [i for i, b in enumerate(trained.source_cross) if b.gate.any()]
@@ -787,7 +783,30 @@ def test_the_pipeline_default_runs_the_blocks_untrained_and_weights_loads_a_file
     own, lg = trained.token_confidence[1], trained.lightglue.token_confidence[1]
     assert not torch.equal(own.token[0].weight, lg.token[0].weight)
     # its adaptive-depth threshold, chosen on the quadruplets' tuning split (docs/MODEL_CARD.md)
-    assert trained.conf["depth_confidence"] == 0.98 and default.conf["depth_confidence"] == 0.95
+    assert trained.conf["depth_confidence"] == 0.98
+    path = str(shipped_weight_path("comatcher_disk.pt"))
+    given = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"weights": path}}))
+    state = trained.multiview_state_dict(compact=True)  # layers without blocks: random, unused
+    assert all(torch.equal(v, state[k]) for k, v in given.multiview_state_dict(True).items())
+    untrained = make_comatcher(
+        load_config(None, {"device": "cpu", "matcher": {"weights": UNTRAINED}})
+    )
+    blocks = [*untrained.source_cross, *untrained.target_cross]
+    assert all(not b.gate.any() for b in blocks) and untrained.conf["correlation"]
+    assert untrained.conf["depth_confidence"] == 0.95
+    own, lg = untrained.token_confidence[1], untrained.lightglue.token_confidence[1]
+    assert torch.equal(own.token[0].weight, lg.token[0].weight)  # LightGlue's heads
+
+
+def test_untrained_weights_are_for_comatcher_only():
+    from groupmatch.config import load_config
+
+    with pytest.raises(GroupmatchError) as err:
+        load_config(None, {"matcher": {"type": "lightglue", "weights": "untrained"}})
+    assert str(err.value) == (
+        "command line: matcher.weights must be a file with matcher.type lightglue ('untrained' "
+        "is for comatcher), got 'untrained'"
+    )
 
 
 def test_shipped_weights_beat_lightglue_on_a_repetitive_group(tmp_path):

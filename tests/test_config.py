@@ -114,3 +114,21 @@ def test_every_setting_belongs_to_a_stage_or_changes_no_output():
     # --overwrite removes every stage's files
     assert {name for files in STAGE_FILES.values() for name in files} <= set(OUTPUT_FILES)
     assert "stages.json" in OUTPUT_FILES
+
+
+def test_the_comatcher_file_is_recorded_by_content(tmp_path):
+    from groupmatch.config import COMATCHER_WEIGHTS, WEIGHTS_DIR
+    from groupmatch.stages import file_digest, stage_settings
+
+    shipped = file_digest(WEIGHTS_DIR / COMATCHER_WEIGHTS)
+    assert shipped is not None
+    assert stage_settings(Config().to_dict())["matching"]["matcher"]["weights_sha1"] == shipped
+    untrained = load_config(None, {"matcher": {"weights": "untrained"}}).to_dict()
+    assert "weights_sha1" not in stage_settings(untrained)["matching"]["matcher"]
+    path = tmp_path / "w.pt"
+    path.write_bytes(b"first")
+    config = load_config(None, {"matcher": {"weights": str(path)}}).to_dict()
+    first = stage_settings(config)
+    path.write_bytes(b"retrained")  # the same path, another file: its matches are redone
+    second = stage_settings(config)
+    assert second["matching"] != first["matching"] and second["connecting"] == first["connecting"]

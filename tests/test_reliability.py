@@ -169,12 +169,14 @@ def test_changing_the_mapper_redoes_only_mapping(eight_images, tmp_path, one_thr
         # to LightGlue and back: matches.h5 held connecting's matches too, so both are redone
         lightglue = {**settings, "matcher": {"type": "lightglue"}}
         groupmatch.reconstruct(eight_images, out, _config_of(lightglue), progress=False)
-        assert "settings changed (matcher.type): redoing matching, verification, mapping\n" in (
+        # the shipped CoMatcher file's digest goes too
+        changed = "matcher.type, matcher.weights_sha1"
+        assert f"settings changed ({changed}): redoing matching, verification, mapping\n" in (
             _log(out)
         )
         summary = groupmatch.reconstruct(eight_images, out, other, progress=False)
         assert (
-            "settings changed (matcher.type): redoing connecting, matching, verification, "
+            f"settings changed ({changed}): redoing connecting, matching, verification, "
             "mapping\n" in _log(out)
         )
         assert summary["registered"] == 8
