@@ -1,0 +1,85 @@
+"""Match precision of finished runs against the true cameras, before verification.
+
+For each scene and method folder under ``WORK/runs/<scene>/`` (runs of ``bench_reconstruct.py``),
+every pair of the run's ``pairs.txt`` is read from its ``matches.h5`` (connecting's and
+matching's matches, what verification is given), and a match counts as correct when its
+symmetric epipolar distance under the true cameras is below ``--px`` pixels (the quadruplet
+benchmark's test for real scenes). Printed per run: pairs, matches, correct, wrong, precision;
+and against the first method, the change in correct and in wrong matches. The methods of a
+scene must share features (``--reuse-features``) for the counts to compare.
+
+    .venv/bin/python benchmarks/bench_match_precision.py --work out/bench \\
+        --scenes fountain-P11 Herz-Jesus-P8 templeRing \\
+        --methods disk_lightglue disk_comatcher disk_comatcher_v2w98
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from bench_quadruplets import correct_matches
+from bench_reconstruct import REAL_SCENES
+from bench_sfm_seeds import scene_folder
+
+from groupmatch.io import read_features, read_matches_of_pairs, read_pairs
+from groupmatch.synthetic.geometry import load_ground_truth
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_counts(run: Path, gt: dict, px: float) -> tuple[int, int, int]:
+    """(pairs, matches, correct) over the pairs of one run."""
+    pairs = read_pairs(run / "pairs.txt")
+    names = {n for p in pairs for n in p}
+    keypoints = {n: read_features(run / "features.h5", n)["keypoints"] for n in names}
+    matches = correct = 0
+    for (a, b), (idx, _) in zip(
+        pairs, read_matches_of_pairs(run / "matches.h5", pairs), strict=True
+    ):
+        x0, x1 = keypoints[a][idx[:, 0]], keypoints[b][idx[:, 1]]
+        matches += len(idx)
+        correct += int(correct_matches(x0, x1, gt[a], gt[b], None, px).sum())
+    return len(pairs), matches, correct
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench")
+    parser.add_argument("--scenes", nargs="+", default=list(REAL_SCENES))
+    parser.add_argument("--methods", nargs="+", default=["disk_lightglue", "disk_comatcher"])
+    parser.add_argument(
+        "--px", type=float, default=3.0, help="epipolar distance of a correct match"
+    )
+    args = parser.parse_args()
+
+    print(f"symmetric epipolar distance < {args.px} px under the true cameras, all pairs matched")
+    print(
+        "| scene | method | pairs | matches | correct | wrong | precision % "
+        f"| correct vs {args.methods[0]} | wrong vs {args.methods[0]} |"
+    )
+    print("|" + "---|" * 9)
+    for scene in args.scenes:
+        gt = load_ground_truth(scene_folder(args.work, scene))
+        base = None
+        for method in args.methods:
+            run = args.work / "runs" / scene / method
+            if not (run / "matches.h5").is_file():
+                print(f"| {scene} | {method} | (no run in {run}) |")
+                continue
+            pairs, matches, correct = run_counts(run, gt, args.px)
+            wrong = matches - correct
+            base = base or (correct, wrong)
+            change = [
+                f"{100 * (now / max(then, 1) - 1):+.1f}%"
+                for now, then in zip((correct, wrong), base, strict=True)
+            ]
+            print(
+                f"| {scene} | {method} | {pairs} | {matches} | {correct} | {wrong} | "
+                f"{100 * correct / max(matches, 1):.2f} | {change[0]} | {change[1]} |",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
