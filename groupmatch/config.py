@@ -211,7 +211,7 @@ def comatcher_weights(weights: str | None) -> Path | None:
     file that ships for None, none (zero gates) for ``"untrained"``, else the given file."""
     if weights == UNTRAINED:
         return None
-    return WEIGHTS_DIR / COMATCHER_WEIGHTS if weights is None else Path(weights)
+    return Path(weights) if weights else WEIGHTS_DIR / COMATCHER_WEIGHTS
 
 
 def _get(config: Config, dotted: str):

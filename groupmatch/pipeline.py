@@ -338,7 +338,7 @@ def make_comatcher(config: Config):
     from .models.weights import select_device, shipped_weight_path
 
     weights = config.matcher.weights
-    path = shipped_weight_path(COMATCHER_WEIGHTS) if weights is None else comatcher_weights(weights)
+    path = comatcher_weights(weights) if weights else shipped_weight_path(COMATCHER_WEIGHTS)
     return load_comatcher(
         mv_weights=path,
         device=select_device(config.device),
@@ -351,11 +351,12 @@ def check_weights(config: Config) -> None:
     on the CPU, the model that takes it: before any stage runs, not after hours of features."""
     path = config.matcher.weights
     comatcher = config.matcher.type == "comatcher"
-    if config.matcher.type == "nn" or path == UNTRAINED or not (path or comatcher):
+    if config.matcher.type == "nn" or path == UNTRAINED:
         return
     cpu = replace(config, device="cpu")
-    if path is None:  # the shipped file: its own error says to reinstall
-        make_comatcher(cpu)
+    if not path:  # the default: the shipped CoMatcher file (whose error says to reinstall)
+        if comatcher:
+            make_comatcher(cpu)
         return
     try:
         if comatcher:

@@ -265,6 +265,21 @@ def test_weights_are_checked_before_any_stage(tmp_path, sample_fountain, matcher
     assert not (tmp_path / "out").exists()  # before the features, not after them
 
 
+def test_a_missing_shipped_file_is_reported_before_any_stage(
+    tmp_path, sample_fountain, monkeypatch
+):
+    import groupmatch.models.weights
+
+    monkeypatch.setattr(groupmatch.models.weights, "WEIGHTS_DIR", tmp_path / "weights")
+    result = run("reconstruct", sample_fountain / "images", tmp_path / "out")
+    assert result.exit_code == 2
+    missing = tmp_path / "weights" / "comatcher_disk.pt"
+    assert _last_line(result) == (
+        f"error: the shipped weights {missing} are missing: reinstall groupmatch, or pass --weights"
+    )
+    assert not (tmp_path / "out").exists()
+
+
 def test_untrained_weights_with_lightglue(tmp_path, sample_fountain):
     out = tmp_path / "out"
     args = ["--matcher", "lightglue", "--weights", "untrained"]
