@@ -506,9 +506,10 @@ def test_nearest_points_itself_first_and_padding():
     assert nearest_points(kpts, mask, 4)[0, 0].tolist() == [0, 2, 1, -1]
 
 
-def test_source_cross_window_against_explicit_loops():
+@pytest.mark.parametrize("k", [3, 1])  # K = 1: the mates-only form (no rotation, fewer rows)
+def test_source_cross_window_against_explicit_loops(k):
     torch.manual_seed(0)
-    m, n, d, heads, k = 3, 12, 32, 4, 3
+    m, n, d, heads = 3, 12, 32, 4
     block = SourceCrossBlock(d, heads).eval()
     lightglue = LightGlue(weights=False, descriptor_dim=d, num_heads=heads, n_layers=1)
     x = torch.randn(m, n, d)

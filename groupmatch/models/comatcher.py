@@ -303,6 +303,8 @@ class SourceCrossBlock(_GatedBlock):
         """
         if rows is None:
             rows = torch.nonzero((mates >= 0).any(1), as_tuple=True)
+        if neighbors.shape[-1] == 1:
+            return self._mates_message(x, mates, rows, mask)
         ii, uu = rows
         q, k, v = self.qkv(x)  # (M, H, N, Dh)
         h, dh = q.shape[1], q.shape[-1]
@@ -326,6 +328,43 @@ class SourceCrossBlock(_GatedBlock):
         logits = (logits * self.head_dim**-0.5).masked_fill(~valid[:, None], -float("inf"))
         probs = logits.flatten(2).softmax(-1).nan_to_num().view_as(logits)  # no key: zeros
         out = torch.einsum("rhmk,rmkhd->rhd", probs, v.transpose(1, 2)[vj, idx])
+        return self.out_proj(out.reshape(-1, h * dh))
+
+    def _mates_message(
+        self,
+        x: torch.Tensor,
+        mates: torch.Tensor,
+        rows: tuple[torch.Tensor, torch.Tensor],
+        mask: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """:meth:`window_message` with K = 1: each row attends to its mates alone, (R, D).
+
+        The geometric constraint drops out: query and key are rotated by the same position (the
+        mate's), and a rotation leaves a dot product unchanged. Projections are computed only
+        for the rows and their mates, not for every point.
+        """
+        ii, uu = rows
+        m, n, _ = x.shape
+        h, dh = self.heads, self.head_dim
+        w = mates[ii, :, uu]  # (R, M): u's mate in each view, -1 for none
+        views = torch.arange(m, device=x.device)[None].expand_as(w)
+        valid = (w >= 0) & (views != ii[:, None])
+        w = w.clamp(min=0)
+        if mask is not None:
+            valid &= mask[views, w]
+        read = torch.zeros((m, n), dtype=torch.bool, device=x.device)
+        read[ii, uu] = True
+        read[views[valid], w[valid]] = True
+        points = torch.nonzero(read, as_tuple=True)
+        slot = torch.zeros((m, n), dtype=torch.long, device=x.device)
+        slot[points] = torch.arange(points[0].numel(), device=x.device)
+        qkv = self.to_qkv(x[points]).unflatten(-1, (3, h, dh))  # (P, 3, H, Dh)
+        q = qkv[slot[ii, uu], 0]  # (R, H, Dh)
+        kv = qkv[slot[views, w]]  # (R, M, 3, H, Dh); invalid entries are masked below
+        logits = (q[:, None] * kv[:, :, 1]).sum(-1) * dh**-0.5  # (R, M, H)
+        logits = logits.masked_fill(~valid[..., None], -float("inf"))
+        probs = logits.softmax(1).nan_to_num()  # a row without a mate gets a zero message
+        out = (probs[..., None] * kv[:, :, 2]).sum(1)  # (R, H, Dh)
         return self.out_proj(out.reshape(-1, h * dh))
 
     def forward(
