@@ -299,7 +299,8 @@ class SourceCrossBlock(_GatedBlock):
         none) around its mate w in each other view: one softmax over those (M - 1) K keys (with
         K = 1, attention over u's mates). With ``geometric`` the logit is
         ``(R(p_w) q_u) . (R(p_v) k_v)``, as in :meth:`message`. The cost is linear in N, where
-        :meth:`message` is quadratic; a row without a key gets a zero message.
+        :meth:`message` is quadratic; a row without a key gets a zero message. K = 1 goes
+        through :meth:`_mates_message`.
         """
         if rows is None:
             rows = torch.nonzero((mates >= 0).any(1), as_tuple=True)
