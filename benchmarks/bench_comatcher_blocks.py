@@ -4,7 +4,8 @@ Random features and keypoints (the cost does not depend on the values); each sou
 mate in each other source with probability ``--tracked``. Rows: LightGlue's self-attention over
 the M sources and over the M target copies, its cross-attention over the M pairs (together one
 LightGlue layer for the M pairs), Source Cross (the paper's full attention, with and without the
-geometric constraint, and the local form of ``source_window`` K), and Target Cross.
+geometric constraint, and the local form of ``source_window`` K; for K = 1 also through the
+general K-window code, which the mates-only path replaces), and Target Cross.
 
     .venv/bin/python benchmarks/bench_comatcher_blocks.py [--points 1024 2048] [--sources 4]
         [--windows 1 4 8] [--tracked 0.4] [--repeats 5]
@@ -51,6 +52,9 @@ def time_parts(model: CoMatcher, m: int, n: int, args, gen: torch.Generator) -> 
     enc = lg.posenc(kpts)
     mates = random_mates(m, n, args.tracked, gen)
     windows = [nearest_points(kpts, None, k) for k in args.windows]  # once per pass
+    # window 1 through the general K-window code (a second, empty neighbour: the same messages),
+    # against the mates-only path that K = 1 takes
+    general = [torch.cat([w, torch.full_like(w, -1)], -1) for w in windows if w.shape[-1] == 1]
     runs = [
         lambda: layer.self_attn(x_s, enc),
         lambda: layer.self_attn(x_t, enc),
@@ -59,6 +63,7 @@ def time_parts(model: CoMatcher, m: int, n: int, args, gen: torch.Generator) -> 
         lambda: sc(x_s, enc, None, mates, True),
         lambda: sc(x_s, enc, None, mates, False),
         *[lambda near=near: sc(x_s, enc, None, mates, True, None, near) for near in windows],
+        *[lambda near=near: sc(x_s, enc, None, mates, True, None, near) for near in general],
         lambda: tc(x_t),
     ]
     with torch.inference_mode():
@@ -82,7 +87,9 @@ def main() -> None:
     print(f"torch {torch.__version__}, 1 thread, M = {m}, tracked {args.tracked}, median ms")
     header = ["LightGlue self (sources)", "self (target copies)", "cross (pairs)"]
     header += ["LightGlue layer", "Source Cross", "no geometric"]
-    header += [f"window {k}" for k in args.windows] + ["Target Cross", "points with a mate"]
+    header += [f"window {k}" for k in args.windows]
+    header += ["window 1, general form"] * (1 in args.windows)
+    header += ["Target Cross", "points with a mate"]
     print("| points | " + " | ".join(header) + " |")
     print("|" + "---|" * (len(header) + 1))
     for n in args.points:
