@@ -353,11 +353,13 @@ def check_weights(config: Config) -> None:
     comatcher = config.matcher.type == "comatcher"
     if config.matcher.type == "nn" or path == UNTRAINED:
         return
-    cpu = replace(config, device="cpu")
-    if not path:  # the default: the shipped CoMatcher file (whose error says to reinstall)
+    if not path:  # the default: the shipped CoMatcher file, whose layout the tests check
         if comatcher:
-            make_comatcher(cpu)
+            from .models.weights import shipped_weight_path
+
+            shipped_weight_path(COMATCHER_WEIGHTS)  # missing: an error that says to reinstall
         return
+    cpu = replace(config, device="cpu")
     try:
         if comatcher:
             make_comatcher(cpu)
