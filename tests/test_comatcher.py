@@ -121,6 +121,30 @@ def test_zero_gates_without_correlation_equal_parallel_lightglue(group, conf, dt
         assert torch.isinf(log[n:-1, :-1]).all()
 
 
+def test_the_group_shares_the_target_self_attention_of_layer_0(group):
+    """The target copies are one tensor until the first cross-attention: layer 0's self-attention
+    sees the target once per group, later layers once per pair (outputs: the test above)."""
+    model = CoMatcher(FULL).eval()
+    t = len(group["target"]["keypoints"])
+    sources = [
+        subset(f, min(len(f["keypoints"]), t - 1 - k)) for k, f in enumerate(group["sources"])
+    ]
+    tracks = [ids[: len(f["keypoints"])] for ids, f in zip(group["tracks"], sources, strict=True)]
+    calls: dict[int, int] = {}
+    hooks = [
+        layer.self_attn.register_forward_pre_hook(
+            lambda _m, args, i=i: calls.__setitem__(i, calls.get(i, 0) + (args[0].shape[1] == t))
+        )
+        for i, layer in enumerate(model.lightglue.transformers[:2])
+    ]
+    try:
+        run(model, group_inputs(group["target"], sources, tracks))
+    finally:
+        for h in hooks:
+            h.remove()
+    assert calls == {0: 1, 1: len(sources)}  # the sources have fewer points than the target
+
+
 def test_one_source_is_lightglue(group):
     # Correlation and multiview on: nothing to share with one source.
     model = CoMatcher(FULL).eval()

@@ -992,12 +992,18 @@ class CoMatcher(nn.Module):
                 ks.gather_enc(_rows_enc(enc_s, active)),
                 ks.mask,
             )
-            xt = _self_attn_per_pair(
-                layer.self_attn,
-                kt.take(x_t, active),
-                kt.gather_enc(_rows_enc(enc_t, active)),
-                kt.mask,
-            )
+            if i == 0:
+                # The pairs' target copies are one expanded tensor until the first cross-attention:
+                # its self-attention runs once for the group, not once per pair.
+                xt = _self_attn_per_pair(layer.self_attn, x_t[:1], enc_t[:, :1], None)
+                xt = xt.expand(m, -1, -1)
+            else:
+                xt = _self_attn_per_pair(
+                    layer.self_attn,
+                    kt.take(x_t, active),
+                    kt.gather_enc(_rows_enc(enc_t, active)),
+                    kt.mask,
+                )
             sc, tc = self.source_cross[i], self.target_cross[i]
             skip = self.conf["skip_zero_gates"]
             run_sc = multiview and not (skip and sc.is_identity())
