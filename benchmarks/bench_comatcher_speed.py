@@ -155,9 +155,9 @@ def main() -> None:
         subsets[path] = load_comatcher(mv_weights=path, **depth)
     pair_matcher = LightGlueMatcher({"batch_size": 8}, device="cpu")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {args.repeats} repeats")
-    windows = sorted({int(b.window) for b in gated.source_cross})
+    windows = sorted({int(b.window) for b in gated.source_cross if bool(b.gate.any())})
     gates = args.weights[0] if args.weights else "random gates in [0, 0.2)"
-    print(f"gated model: {gates}, Source Cross windows {windows}")
+    print(f"gated model: {gates}, Source Cross windows (of the blocks that act) {windows}")
     subset_rows = []
     print(
         "| points | M | LightGlue full ms/pair | LightGlue adaptive ms/pair (stop) | "
