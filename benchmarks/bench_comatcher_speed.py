@@ -26,7 +26,8 @@ for D above 0.95).
 (the others' gates set to zero, so inference skips them), e.g. ``--gate-layers 0-8 0-2 6-8 0,4,8``:
 what a model trained with ``model.layers`` (a subset of the layers carrying Source/Target Cross)
 costs. Further ``--weights`` files are timed in the same table, in the same interleaved
-repeats (with ``--depth-confidence`` when given, else each file's own threshold).
+repeats (with ``--depth-confidence`` when given, else each file's own threshold), and so is the
+first file with each ``--skip-confident-pairs`` value (``CoMatcher(skip_confident_pairs=V)``).
 
     .venv/bin/python benchmarks/bench_comatcher_speed.py [--repeats 3] [--threads 1]
         [--weights out/training/v2/run/comatcher_mv_best.pt] [--gate-layers 0-8 6-8]
@@ -128,6 +129,13 @@ def main() -> None:
         default=None,
         help="the gated model's adaptive depth threshold [default: CoMatcher's, 0.95]",
     )
+    parser.add_argument(
+        "--skip-confident-pairs",
+        type=float,
+        nargs="*",
+        default=[],
+        help="second-table rows: the first --weights file with CoMatcher(skip_confident_pairs=V)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     all_feats = extract([0, 1, 2, 3, 4], max(args.points))
@@ -153,6 +161,12 @@ def main() -> None:
     }
     for path in args.weights[1:]:
         subsets[path] = load_comatcher(mv_weights=path, **depth)
+    for value in args.skip_confident_pairs:
+        if not args.weights:
+            parser.error("--skip-confident-pairs needs --weights")
+        subsets[f"{args.weights[0]}, skip_confident_pairs {value}"] = load_comatcher(
+            mv_weights=args.weights[0], skip_confident_pairs=value, **depth
+        )
     pair_matcher = LightGlueMatcher({"batch_size": 8}, device="cpu")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {args.repeats} repeats")
     windows = sorted({int(b.window) for b in gated.source_cross if bool(b.gate.any())})

@@ -80,6 +80,7 @@ from .lightglue import (
     apply_rotary,
     compact_order,
     confident_pairs,
+    confident_ratio,
     filter_matches,
     gather_encoding,
     keep_points,
@@ -787,6 +788,10 @@ class CoMatcher(nn.Module):
         # records the value chosen for its confidence heads, used unless this is given
         "depth_confidence": 0.95,
         "width_confidence": 0.99,  # point pruning in inference (as LightGlue's), -1 disables
+        # in inference, a pair whose share of confident points (LightGlue's stopping statistic)
+        # after a layer exceeds this gets no Source/Target Cross update and no correlation in
+        # the next (its features still serve the others); -1 disables
+        "skip_confident_pairs": -1,
         "filter_threshold": 0.1,
         "gate_init": 0.0,
         "skip_zero_gates": True,  # skip Source/Target Cross whose gate is exactly zero (identity)
@@ -975,6 +980,9 @@ class CoMatcher(nn.Module):
         # Pairs still running (None: all). A pair that has stopped keeps its features, which the
         # others still see through Source Cross, Target Cross and the correlation.
         active: torch.Tensor | None = None
+        # Pairs left alone by the multi-view parts of this layer (skip_confident_pairs; None: none)
+        left: torch.Tensor | None = None
+        leave = self.conf["skip_confident_pairs"] >= 0 and self._inference()
         # Points in play per pair (None: all real points); pruned ones are frozen and no keys.
         keep_s, keep_t, pruned = mask_s, None, False
         counts = (n_real, torch.full((m,), t, device=device))
@@ -1004,17 +1012,20 @@ class CoMatcher(nn.Module):
                     kt.gather_enc(_rows_enc(enc_t, active)),
                     kt.mask,
                 )
+            # the running pairs that the multi-view parts update (None: all)
+            helped = active if left is None else ~left if active is None else active & ~left
+            some = helped is None or bool(helped.any())
             sc, tc = self.source_cross[i], self.target_cross[i]
             skip = self.conf["skip_zero_gates"]
-            run_sc = multiview and not (skip and sc.is_identity())
-            run_tc = multiview and not (skip and tc.is_identity())
+            run_sc = multiview and some and not (skip and sc.is_identity())
+            run_tc = multiview and some and not (skip and tc.is_identity())
             if run_sc or run_tc:
                 x_s, x_t = ks.put(x_s, active, xs), kt.put(x_t, active, xt)
                 if run_sc:
                     near = neighbors[..., : windows[i]] if windows[i] else None
-                    x_s = sc(x_s, enc_s, keep_s, mates, geometric, active, near)
+                    x_s = sc(x_s, enc_s, keep_s, mates, geometric, helped, near)
                 if run_tc:
-                    x_t = tc(x_t, active, keep_t)
+                    x_t = tc(x_t, helped, keep_t)
                 xs, xt = ks.take(x_s, active), kt.take(x_t, active)
             affected, layer_mates, layer_has = None, mates, has_mate
             if correlation and i > 0:
@@ -1027,8 +1038,8 @@ class CoMatcher(nn.Module):
                 affected = (conf_now < self.theta[i]) & layer_has
                 if keep_s is not None:
                     affected &= keep_s
-                if active is not None:
-                    affected &= active[:, None]
+                if helped is not None:
+                    affected &= helped[:, None]
                 affected = affected if bool(affected.any()) else None
             if affected is None:
                 xs, xt = _cross_attn_per_pair(layer.cross_attn, xs, xt, ks.mask, kt.mask)
@@ -1050,15 +1061,19 @@ class CoMatcher(nn.Module):
             confidences.append(
                 conf_now if active is None else conf_now.masked_fill(~active[:, None], torch.nan)
             )
-            if not (adaptive or prune):
+            if not (adaptive or prune or leave):
                 continue
-            token_t = head.score(xt) if adaptive else None
+            token_t = head.score(xt) if adaptive or leave else None
             th = lg.confidence_thresholds[i]
             running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
             done = torch.zeros(token_s.shape[0], dtype=torch.bool, device=device)
+            sub_counts = (_rows(counts[0], active), _rows(counts[1], active))
+            if leave:
+                share = confident_ratio(token_s, token_t, ks.mask, kt.mask, *sub_counts, th)
+                left = torch.zeros(m, dtype=torch.bool, device=device)
+                left[running] = share > self.conf["skip_confident_pairs"]
             if adaptive:
                 ratio = self.conf["depth_confidence"]
-                sub_counts = (_rows(counts[0], active), _rows(counts[1], active))
                 done = confident_pairs(token_s, token_t, ks.mask, kt.mask, *sub_counts, th, ratio)
             if bool(done.any()):
                 finished = running.clone()

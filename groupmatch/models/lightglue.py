@@ -448,6 +448,25 @@ def keep_points(
     return keep if mask is None else keep & mask
 
 
+def confident_ratio(
+    token0: torch.Tensor,
+    token1: torch.Tensor,
+    mask0: torch.Tensor | None,
+    mask1: torch.Tensor | None,
+    count0: torch.Tensor,
+    count1: torch.Tensor,
+    threshold: float,
+) -> torch.Tensor:
+    """The share (B,) of each pair's initial points (``count0``, ``count1`` (B,) or scalars) with
+    a token confidence of at least ``threshold``. ``token0`` (B, M), ``token1`` (B, N) are the
+    points in play, masks (B, M), (B, N) their real ones; pruned points count as confident, as in
+    the official implementation."""
+    unsure0, unsure1 = token0 < threshold, token1 < threshold
+    unsure0 = unsure0 if mask0 is None else unsure0 & mask0
+    unsure1 = unsure1 if mask1 is None else unsure1 & mask1
+    return 1.0 - (unsure0.sum(1) + unsure1.sum(1)).float() / (count0 + count1).clamp(min=1)
+
+
 def confident_pairs(
     token0: torch.Tensor,
     token1: torch.Tensor,
@@ -459,14 +478,9 @@ def confident_pairs(
     min_ratio: float,
 ) -> torch.Tensor:
     """LightGlue's stopping rule per pair (B,) bool: more than ``min_ratio`` of the pair's
-    initial points (``count0``, ``count1`` (B,) or scalars) have a token confidence of at least
-    ``threshold``. ``token0`` (B, M), ``token1`` (B, N) are the points in play, masks (B, M),
-    (B, N) their real ones; pruned points count as confident, as in the official
-    implementation, and a pair with no points on one side is done (nothing to match)."""
-    unsure0, unsure1 = token0 < threshold, token1 < threshold
-    unsure0 = unsure0 if mask0 is None else unsure0 & mask0
-    unsure1 = unsure1 if mask1 is None else unsure1 & mask1
-    ratio = 1.0 - (unsure0.sum(1) + unsure1.sum(1)).float() / (count0 + count1).clamp(min=1)
+    points are confident (:func:`confident_ratio`); a pair with no points on one side is done
+    (nothing to match)."""
+    ratio = confident_ratio(token0, token1, mask0, mask1, count0, count1, threshold)
     return (ratio > min_ratio) | (count0 == 0) | (count1 == 0)
 
 
