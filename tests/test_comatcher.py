@@ -676,18 +676,24 @@ def test_multiview_blocks_and_correlation_change_the_output(group):
 
 @pytest.mark.parametrize("width", [0.99, -1], ids=["pruning", "no-pruning"])
 def test_skip_confident_pairs_leaves_those_pairs_to_lightglue(group, width):
-    """0: every pair with a confident point is left alone after layer 0, so the shipped file
-    runs as its trunk and heads alone; 1: no pair is ever confident enough, the default."""
+    """0: every pair with a confident point is left to LightGlue after layer 0 (the shipped file
+    has no blocks there): LightGlue's trunk, heads and depth threshold from layer 1 on; 1: no
+    pair is ever confident enough, the default."""
     from groupmatch.models.weights import shipped_weight_path
 
     path = shipped_weight_path("comatcher_disk.pt")
     data = group_inputs(group["target"], group["sources"], group["tracks"])
     conf = {"mv_weights": path, "width_confidence": width}
     default = run(CoMatcher(conf).eval(), data)
-    bare = run(CoMatcher({**conf, "multiview": False, "correlation": False}).eval(), data)
     left = run(CoMatcher({**conf, "skip_confident_pairs": 0.0}).eval(), data)
     never = run(CoMatcher({**conf, "skip_confident_pairs": 1.0}).eval(), data)
-    assert not torch.equal(default["matches0"], bare["matches0"])  # the blocks do something
+    # the file's layer-0 head, then LightGlue's heads and threshold, no multi-view parts
+    bare = CoMatcher({**conf, "multiview": False, "correlation": False, "depth_confidence": 0.95})
+    for k in range(1, len(bare.token_confidence)):
+        bare.token_confidence[k].load_state_dict(bare.lightglue.token_confidence[k].state_dict())
+    bare = run(bare.eval(), data)
+    assert (bare["stops"] > 1).all() and (left["stops"] > 1).all()  # layer 0's threshold: unused
+    assert not torch.equal(default["matches0"], left["matches0"])  # the blocks do something
     for key in OUT_KEYS:
         assert torch.equal(left[key], bare[key]), key
         assert torch.equal(never[key], default[key]), key

@@ -789,8 +789,9 @@ class CoMatcher(nn.Module):
         "depth_confidence": 0.95,
         "width_confidence": 0.99,  # point pruning in inference (as LightGlue's), -1 disables
         # in inference, a pair whose share of confident points (LightGlue's stopping statistic)
-        # after a layer exceeds this gets no Source/Target Cross update and no correlation in
-        # the next (its features still serve the others); -1 disables
+        # after a layer exceeds this is left to LightGlue for the rest of the pass: no
+        # Source/Target Cross update, no correlation, and LightGlue's own confidence heads and
+        # depth threshold (its features still serve the others); -1 disables
         "skip_confident_pairs": -1,
         "filter_threshold": 0.1,
         "gate_init": 0.0,
@@ -980,7 +981,7 @@ class CoMatcher(nn.Module):
         # Pairs still running (None: all). A pair that has stopped keeps its features, which the
         # others still see through Source Cross, Target Cross and the correlation.
         active: torch.Tensor | None = None
-        # Pairs left alone by the multi-view parts of this layer (skip_confident_pairs; None: none)
+        # Pairs left to LightGlue for the rest of the pass (skip_confident_pairs; None: none)
         left: torch.Tensor | None = None
         leave = self.conf["skip_confident_pairs"] >= 0 and self._inference()
         # Points in play per pair (None: all real points); pruned ones are frozen and no keys.
@@ -1055,6 +1056,12 @@ class CoMatcher(nn.Module):
                 break
             head = self.token_confidence[i]
             token_s = head.score(xs)  # (A, K) of the points in play
+            to_lightglue = None if left is None else _rows(left, active)  # (A,) bool
+            if to_lightglue is not None and bool(to_lightglue.any()):
+                own = to_lightglue[:, None]
+                token_s = torch.where(own, lg.token_confidence[i].score(xs), token_s)
+            else:
+                to_lightglue = None
             if conf_now is None:
                 conf_now = x_s.new_zeros((m, n))
             conf_now = ks.put(conf_now, active, token_s)
@@ -1064,16 +1071,23 @@ class CoMatcher(nn.Module):
             if not (adaptive or prune or leave):
                 continue
             token_t = head.score(xt) if adaptive or leave else None
+            if token_t is not None and to_lightglue is not None:
+                lg_t = lg.token_confidence[i].score(xt)
+                token_t = torch.where(to_lightglue[:, None], lg_t, token_t)
             th = lg.confidence_thresholds[i]
             running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
             done = torch.zeros(token_s.shape[0], dtype=torch.bool, device=device)
             sub_counts = (_rows(counts[0], active), _rows(counts[1], active))
             if leave:
                 share = confident_ratio(token_s, token_t, ks.mask, kt.mask, *sub_counts, th)
-                left = torch.zeros(m, dtype=torch.bool, device=device)
-                left[running] = share > self.conf["skip_confident_pairs"]
+                if left is None:
+                    left = torch.zeros(m, dtype=torch.bool, device=device)
+                left[running] |= share > self.conf["skip_confident_pairs"]
             if adaptive:
                 ratio = self.conf["depth_confidence"]
+                if to_lightglue is not None:
+                    lg_ratio = LightGlue.default_conf["depth_confidence"]
+                    ratio = torch.where(to_lightglue, lg_ratio, ratio)
                 done = confident_pairs(token_s, token_t, ks.mask, kt.mask, *sub_counts, th, ratio)
             if bool(done.any()):
                 finished = running.clone()
