@@ -475,11 +475,11 @@ def confident_pairs(
     count0: torch.Tensor,
     count1: torch.Tensor,
     threshold: float,
-    min_ratio: float,
+    min_ratio: float | torch.Tensor,
 ) -> torch.Tensor:
-    """LightGlue's stopping rule per pair (B,) bool: more than ``min_ratio`` of the pair's
-    points are confident (:func:`confident_ratio`); a pair with no points on one side is done
-    (nothing to match)."""
+    """LightGlue's stopping rule per pair (B,) bool: more than ``min_ratio`` (a scalar, or (B,)
+    per pair) of the pair's points are confident (:func:`confident_ratio`); a pair with no
+    points on one side is done (nothing to match)."""
     ratio = confident_ratio(token0, token1, mask0, mask1, count0, count1, threshold)
     return (ratio > min_ratio) | (count0 == 0) | (count1 == 0)
 
