@@ -1014,7 +1014,9 @@ class CoMatcher(nn.Module):
                     kt.mask,
                 )
             # the running pairs that the multi-view parts update (None: all)
-            helped = active if left is None else ~left if active is None else active & ~left
+            helped = active
+            if left is not None:
+                helped = ~left if active is None else active & ~left
             some = helped is None or bool(helped.any())
             sc, tc = self.source_cross[i], self.target_cross[i]
             skip = self.conf["skip_zero_gates"]
@@ -1077,9 +1079,10 @@ class CoMatcher(nn.Module):
             th = lg.confidence_thresholds[i]
             running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
             done = torch.zeros(token_s.shape[0], dtype=torch.bool, device=device)
-            sub_counts = (_rows(counts[0], active), _rows(counts[1], active))
-            if leave:
+            if adaptive or leave:
+                sub_counts = (_rows(counts[0], active), _rows(counts[1], active))
                 share = confident_ratio(token_s, token_t, ks.mask, kt.mask, *sub_counts, th)
+            if leave:
                 if left is None:
                     left = torch.zeros(m, dtype=torch.bool, device=device)
                 left[running] |= share > self.conf["skip_confident_pairs"]
@@ -1088,7 +1091,7 @@ class CoMatcher(nn.Module):
                 if to_lightglue is not None:
                     lg_ratio = LightGlue.default_conf["depth_confidence"]
                     ratio = torch.where(to_lightglue, lg_ratio, ratio)
-                done = confident_pairs(token_s, token_t, ks.mask, kt.mask, *sub_counts, th, ratio)
+                done = confident_pairs(share, *sub_counts, ratio)
             if bool(done.any()):
                 finished = running.clone()
                 finished[running] = done

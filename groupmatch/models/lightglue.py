@@ -468,20 +468,15 @@ def confident_ratio(
 
 
 def confident_pairs(
-    token0: torch.Tensor,
-    token1: torch.Tensor,
-    mask0: torch.Tensor | None,
-    mask1: torch.Tensor | None,
+    share: torch.Tensor,
     count0: torch.Tensor,
     count1: torch.Tensor,
-    threshold: float,
     min_ratio: float | torch.Tensor,
 ) -> torch.Tensor:
-    """LightGlue's stopping rule per pair (B,) bool: more than ``min_ratio`` (a scalar, or (B,)
-    per pair) of the pair's points are confident (:func:`confident_ratio`); a pair with no
-    points on one side is done (nothing to match)."""
-    ratio = confident_ratio(token0, token1, mask0, mask1, count0, count1, threshold)
-    return (ratio > min_ratio) | (count0 == 0) | (count1 == 0)
+    """LightGlue's stopping rule per pair (B,) bool: the pair's share of confident points
+    (:func:`confident_ratio`, (B,)) is more than ``min_ratio`` (a scalar, or (B,) per pair); a
+    pair with no points on one side (``count0``, ``count1``) is done (nothing to match)."""
+    return (share > min_ratio) | (count0 == 0) | (count1 == 0)
 
 
 def compact_order(keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -704,7 +699,8 @@ class LightGlue(nn.Module):
             if self.conf["depth_confidence"] > 0:
                 token0, token1 = self.token_confidence[i](desc0, desc1)
                 ratio = self.conf["depth_confidence"]
-                done = confident_pairs(token0, token1, mask0, mask1, *counts, th, ratio)
+                share = confident_ratio(token0, token1, mask0, mask1, *counts, th)
+                done = confident_pairs(share, *counts, ratio)
                 if bool(done.all()):
                     break
                 if bool(done.any()):
