@@ -348,9 +348,10 @@ class SourceCrossBlock(_GatedBlock):
         ii, uu = rows
         m, n, _ = x.shape
         h, dh = self.heads, self.head_dim
-        w = mates[ii, :, uu]  # (R, M): u's mate in each view, -1 for none
-        views = torch.arange(m, device=x.device)[None].expand_as(w)
-        valid = (w >= 0) & (views != ii[:, None])
+        # the M - 1 other views of each row (its own view never holds a key)
+        views = (ii[:, None] + torch.arange(1, m, device=x.device)[None]) % m  # (R, M - 1)
+        w = mates[ii[:, None], views, uu[:, None]]  # u's mate in each other view, -1 for none
+        valid = w >= 0
         w = w.clamp(min=0)
         if mask is not None:
             valid &= mask[views, w]
@@ -360,13 +361,16 @@ class SourceCrossBlock(_GatedBlock):
         points = torch.nonzero(read, as_tuple=True)
         slot = torch.zeros((m, n), dtype=torch.long, device=x.device)
         slot[points] = torch.arange(points[0].numel(), device=x.device)
-        qkv = self.to_qkv(x[points]).unflatten(-1, (3, h, dh))  # (P, 3, H, Dh)
-        q = qkv[slot[ii, uu], 0]  # (R, H, Dh)
-        kv = qkv[slot[views, w]]  # (R, M, 3, H, Dh); invalid entries are masked below
-        logits = (q[:, None] * kv[:, :, 1]).sum(-1) * dh**-0.5  # (R, M, H)
+        q, k, v = self.to_qkv(x[points]).unflatten(-1, (3, h, dh)).unbind(1)  # (P, H, Dh) each
+        at = slot[views, w]  # (R, M - 1); invalid entries are masked below
+        q = q[slot[ii, uu]]
+        # one view at a time: gathering (R, M - 1, H, Dh) keys at once is about 2x slower
+        logits = torch.stack([(q * k[at[:, j]]).sum(-1) for j in range(m - 1)], 1) * dh**-0.5
         logits = logits.masked_fill(~valid[..., None], -float("inf"))
-        probs = logits.softmax(1).nan_to_num()  # a row without a mate gets a zero message
-        out = (probs[..., None] * kv[:, :, 2]).sum(1)  # (R, H, Dh)
+        probs = logits.softmax(1).nan_to_num()  # (R, M - 1, H); no mate: a zero message
+        out = torch.zeros_like(q)
+        for j in range(m - 1):
+            out.addcmul_(probs[:, j, :, None], v[at[:, j]])
         return self.out_proj(out.reshape(-1, h * dh))
 
     def forward(
