@@ -584,6 +584,25 @@ def test_source_cross_window_against_explicit_loops(k):
         assert torch.equal(out[0], x[0]) and not torch.equal(out[2], x[2])
 
 
+@pytest.mark.parametrize("m", [1, 2])
+def test_mates_only_source_cross_without_a_mate_sends_a_zero_message(m):
+    """Rows asked for without any mate (M = 1: no other view at all) get out_proj(0)."""
+    torch.manual_seed(0)
+    block = SourceCrossBlock(32, 4).eval()
+    x = torch.randn(m, 5, 32)
+    mates = torch.full((m, m, 5), -1)
+    if m == 2:
+        mates[0, 1, 2], mates[1, 0, 4] = 4, 2  # point 2 of view 0 has a mate; point 1 has none
+    rows = (torch.tensor([0, 0]), torch.tensor([1, 2]))
+    with torch.no_grad():
+        out = block._mates_message(x, mates, rows, None)
+        zero = block.out_proj(torch.zeros(32))
+        torch.testing.assert_close(out[0], zero)
+        if m == 2:  # the row with a mate: its mate's value, the only key
+            _, _, v = block.qkv(x)
+            torch.testing.assert_close(out[1], block.out_proj(v[1, :, 4].flatten()))
+
+
 def test_comatcher_with_source_window_runs_blocks_and_trains(group):
     data = group_inputs(group["target"], group["sources"], group["tracks"])
     windowed = CoMatcher(source_window=8, **NO_ADAPT).eval()

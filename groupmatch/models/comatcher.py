@@ -365,7 +365,9 @@ class SourceCrossBlock(_GatedBlock):
         at = slot[views, w]  # (R, M - 1); invalid entries are masked below
         q = q[slot[ii, uu]]
         # one view at a time: gathering (R, M - 1, H, Dh) keys at once is about 2x slower
-        logits = torch.stack([(q * k[at[:, j]]).sum(-1) for j in range(m - 1)], 1) * dh**-0.5
+        logits = q.new_zeros((len(ii), 0, h))  # M = 1: no other view, a zero message
+        if m > 1:
+            logits = torch.stack([(q * k[at[:, j]]).sum(-1) for j in range(m - 1)], 1) * dh**-0.5
         logits = logits.masked_fill(~valid[..., None], -float("inf"))
         probs = logits.softmax(1).nan_to_num()  # (R, M - 1, H); no mate: a zero message
         out = torch.zeros_like(q)
