@@ -137,6 +137,8 @@ def main() -> None:
         help="second-table rows: the first --weights file with CoMatcher(skip_confident_pairs=V)",
     )
     args = parser.parse_args()
+    if args.skip_confident_pairs and not args.weights:
+        parser.error("--skip-confident-pairs needs --weights")
     torch.set_num_threads(args.threads)
     all_feats = extract([0, 1, 2, 3, 4], max(args.points))
     lightglue = LightGlue(NO_ADAPT).eval()
@@ -162,8 +164,6 @@ def main() -> None:
     for path in args.weights[1:]:
         subsets[path] = load_comatcher(mv_weights=path, **depth)
     for value in args.skip_confident_pairs:
-        if not args.weights:
-            parser.error("--skip-confident-pairs needs --weights")
         subsets[f"{args.weights[0]}, skip_confident_pairs {value}"] = load_comatcher(
             mv_weights=args.weights[0], skip_confident_pairs=value, **depth
         )

@@ -348,6 +348,8 @@ class SourceCrossBlock(_GatedBlock):
         ii, uu = rows
         m, n, _ = x.shape
         h, dh = self.heads, self.head_dim
+        if m == 1:  # no other view: zero messages
+            return self.out_proj(x.new_zeros((len(ii), h * dh)))
         # the M - 1 other views of each row (its own view never holds a key)
         views = (ii[:, None] + torch.arange(1, m, device=x.device)[None]) % m  # (R, M - 1)
         w = mates[ii[:, None], views, uu[:, None]]  # u's mate in each other view, -1 for none
@@ -365,9 +367,7 @@ class SourceCrossBlock(_GatedBlock):
         at = slot[views, w]  # (R, M - 1); invalid entries are masked below
         q = q[slot[ii, uu]]
         # one view at a time: gathering (R, M - 1, H, Dh) keys at once is about 2x slower
-        logits = q.new_zeros((len(ii), 0, h))  # M = 1: no other view, a zero message
-        if m > 1:
-            logits = torch.stack([(q * k[at[:, j]]).sum(-1) for j in range(m - 1)], 1) * dh**-0.5
+        logits = torch.stack([(q * k[at[:, j]]).sum(-1) for j in range(m - 1)], 1) * dh**-0.5
         logits = logits.masked_fill(~valid[..., None], -float("inf"))
         probs = logits.softmax(1).nan_to_num()  # (R, M - 1, H); no mate: a zero message
         out = torch.zeros_like(q)
@@ -575,6 +575,17 @@ def _per_pair(x: torch.Tensor) -> bool:
     working set made a pass about 10% slower than LightGlue on each pair (1024 points, M = 3).
     Batched on other devices and in training (whose per-layer hooks see whole batches)."""
     return x.device.type == "cpu" and x.shape[0] > 0 and not torch.is_grad_enabled()
+
+
+def _token_scores(
+    head: nn.Module, lightglue_head: nn.Module, x: torch.Tensor, to_lightglue: torch.Tensor | None
+) -> torch.Tensor:
+    """Token confidences (A, K) of x (A, K, D) from CoMatcher's ``head``, and from LightGlue's
+    for the pairs ``to_lightglue`` (A,) bool (None: none) that skip_confident_pairs left to it."""
+    own = head.score(x)
+    if to_lightglue is None:
+        return own
+    return torch.where(to_lightglue[:, None], lightglue_head.score(x), own)
 
 
 def _counts(mask: torch.Tensor | None, a: int, k: int) -> list[int]:
@@ -1062,14 +1073,11 @@ class CoMatcher(nn.Module):
             x_s, x_t = ks.put(x_s, active, xs), kt.put(x_t, active, xt)
             if i == n_layers - 1:
                 break
-            head = self.token_confidence[i]
-            token_s = head.score(xs)  # (A, K) of the points in play
+            heads = (self.token_confidence[i], lg.token_confidence[i])
             to_lightglue = None if left is None else _rows(left, active)  # (A,) bool
-            if to_lightglue is not None and bool(to_lightglue.any()):
-                own = to_lightglue[:, None]
-                token_s = torch.where(own, lg.token_confidence[i].score(xs), token_s)
-            else:
+            if to_lightglue is not None and not bool(to_lightglue.any()):
                 to_lightglue = None
+            token_s = _token_scores(*heads, xs, to_lightglue)  # (A, K) of the points in play
             if conf_now is None:
                 conf_now = x_s.new_zeros((m, n))
             conf_now = ks.put(conf_now, active, token_s)
@@ -1078,10 +1086,7 @@ class CoMatcher(nn.Module):
             )
             if not (adaptive or prune or leave):
                 continue
-            token_t = head.score(xt) if adaptive or leave else None
-            if token_t is not None and to_lightglue is not None:
-                lg_t = lg.token_confidence[i].score(xt)
-                token_t = torch.where(to_lightglue[:, None], lg_t, token_t)
+            token_t = _token_scores(*heads, xt, to_lightglue) if adaptive or leave else None
             th = lg.confidence_thresholds[i]
             running = torch.ones(m, dtype=torch.bool, device=device) if active is None else active
             done = torch.zeros(token_s.shape[0], dtype=torch.bool, device=device)
