@@ -26,9 +26,10 @@ import torch
 
 from groupmatch.models.comatcher import CoMatcher
 from groupmatch.models.lightglue import LightGlue, match_pair
-from groupmatch.training.data import build_split, load_scene
+from groupmatch.training.batching import load_scene
+from groupmatch.training.config import load_config
 from groupmatch.training.metrics import evaluate_groups
-from groupmatch.training.train import load_config
+from groupmatch.training.synthetic import build_split
 
 ROOT = Path(__file__).resolve().parents[1]
 

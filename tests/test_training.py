@@ -12,8 +12,9 @@ import yaml
 
 from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints, true_matches
-from groupmatch.training.data import _remap, label_vectors
+from groupmatch.training.batching import _remap
 from groupmatch.training.losses import assignment_nll, confidence_bce, confidence_targets
+from groupmatch.training.records import label_vectors
 from groupmatch.training.train import CHECKPOINT, load_config, lr_factor, train
 
 
@@ -181,7 +182,7 @@ def test_confidence_bce_trains_comatchers_own_heads():
 def test_homography_groups_have_exact_labels_and_tracks(tmp_path):
     import cv2
 
-    from groupmatch.training.data import load_scene
+    from groupmatch.training.batching import load_scene
     from groupmatch.training.homography import (
         apply_homography,
         build_photo_scene,
@@ -267,7 +268,7 @@ def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
     assert (tmp_path / "h" / BEST).is_file()
     assert cv2.imread(str(tmp_path / "h" / CURVES)).shape[0] > 100
     # both kinds of scene were built; the validation photo is not among the training ones
-    from groupmatch.training.data import load_scene
+    from groupmatch.training.batching import load_scene
 
     train_photo = load_scene(tmp_path / "data" / "homography_train" / "0000" / "groups.pt")
     val_photo = load_scene(tmp_path / "data" / "homography_val" / "0000" / "groups.pt")
@@ -277,7 +278,8 @@ def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
 def test_3d_groups_take_tracks_built_as_inference_builds_them(tmp_path):
     from groupmatch.errors import GroupmatchError
     from groupmatch.synthetic.geometry import project_keypoints_from_gt
-    from groupmatch.training.data import build_scene, load_scene
+    from groupmatch.training.batching import load_scene
+    from groupmatch.training.synthetic import build_scene
 
     conf = load_config(_tiny_config(tmp_path, "t"))["data"]
     conf.update(size=[256, 192], tracks="lightglue", overlap_kind="covisibility")

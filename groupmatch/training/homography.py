@@ -2,9 +2,9 @@
 
 Each photo gives ``views`` images (a random homography each: crop scale, rotation, perspective,
 then photometric changes, noise and blur), written as PNGs with their DISK features and a label
-cache ``groups.pt`` in :mod:`groupmatch.training.data`'s layout, plus ``H`` (V, 3, 3) float64,
-each view's homography from photo pixels to view pixels. Every view is a target once, with 2-4
-sources drawn among the other views that share ``min_matches`` true matches with it (a view
+cache ``groups.pt`` in :mod:`.records`' layout (``kind`` "homography"), plus ``H`` (V, 3, 3)
+float64, each view's homography from photo pixels to view pixels. Every view is a target once,
+with 2-4 sources drawn among the other views that share ``min_matches`` true matches with it (a view
 without two such sources is no target); labels and the sources' tracks come from the composed warps
 (:func:`groupmatch.synthetic.geometry.labels_from_projections`), so they are exact.
 
@@ -21,10 +21,12 @@ import cv2
 import numpy as np
 import torch
 
+from ..errors import GroupmatchError
 from ..features import extract
 from ..io import read_features
 from ..synthetic.geometry import labels_from_projections
-from .data import CACHE, feature_record, label_group, save_atomic
+from .records import CACHE, feature_record, label_group, save_atomic
+from .synthetic import texture_splits
 
 default_homography = {
     "size": [480, 320],  # view (width, height)
@@ -180,14 +182,43 @@ def homography_error(
     return float(err) if np.isfinite(err) else float("inf")
 
 
+def split_photos(conf: dict, split: str) -> list[Path]:
+    """The photos of a split (:func:`texture_splits`, sorted): bsds500 [0, val_texture_split)
+    train, the rest and misc validation."""
+    folder = texture_splits(Path(conf["textures"]), Path(conf["root"]), conf["val_texture_split"])
+    return sorted(folder[split].iterdir())
+
+
+def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
+    """Build (or reuse) the homography scenes of ``split``: one per photo, the first
+    ``homography.{split}_photos`` of the split's photos (null: all). Returns the cache paths."""
+    hconf = {**default_homography, **(conf.get("homography") or {})}
+    if not conf["textures"]:
+        raise GroupmatchError("Homography groups need photos: set data.textures.")
+    photos = split_photos(conf, split)
+    count = hconf.get(f"{split}_photos")
+    photos = photos if count is None else photos[: int(count)]
+    features = dict(hconf.get("features") or conf["features"])
+    root = Path(conf["root"]) / f"homography_{split}"
+    seed0 = int(hconf.get("seed", 5000)) + (0 if split == "train" else 100000)
+    out = []
+    for k, photo in enumerate(photos):
+        out.append(build_photo_scene(root / f"{k:04d}", photo, seed0 + k, conf, hconf, features))
+        if progress and ((k + 1) % 20 == 0 or k + 1 == len(photos)):
+            print(f"[homography {split}] {k + 1}/{len(photos)} done", flush=True)
+    return out
+
+
 __all__ = [
     "apply_homography",
     "build_photo_scene",
+    "build_split",
     "default_homography",
     "homography_error",
     "homography_labels",
     "photometric",
     "project_between",
     "random_homography",
+    "split_photos",
     "warp_view",
 ]

@@ -9,8 +9,9 @@ import pycolmap
 import torch
 
 from ..evaluate import pose_auc, pose_error_deg
-from .data import group_batch, top_keypoints
+from .batching import group_batch, top_keypoints
 from .homography import homography_error
+from .records import scene_cameras
 
 AUC_THRESHOLDS = (5, 10, 20)
 
@@ -29,21 +30,11 @@ def _kept(x: np.ndarray, keep: np.ndarray | None) -> np.ndarray:
     return x if keep is None else x[keep]
 
 
-def pinhole_camera(K: np.ndarray, size: np.ndarray) -> pycolmap.Camera:
-    """The PINHOLE camera of intrinsics K (3, 3) and image size (w, h)."""
-    return pycolmap.Camera(
-        model="PINHOLE",
-        width=int(size[0]),
-        height=int(size[1]),
-        params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
-    )
-
-
 def relative_pose_error(
     x0: np.ndarray,
     x1: np.ndarray,
-    K: np.ndarray,
-    size: np.ndarray,
+    cam0: pycolmap.Camera,
+    cam1: pycolmap.Camera,
     R0: np.ndarray,
     t0: np.ndarray,
     R1: np.ndarray,
@@ -52,15 +43,14 @@ def relative_pose_error(
     seed: int = 0,
 ) -> float:
     """max(rotation, translation-direction) error (degrees) of the essential-matrix pose from
-    matched COLMAP pixels x0, x1 (K, 2) with the true intrinsics (seeded LO-RANSAC); inf when
+    matched COLMAP pixels x0, x1 (K, 2) with the true cameras (seeded LO-RANSAC); inf when
     fewer than 5 matches or no estimate."""
     if len(x0) < 5:
         return float("inf")
     opts = pycolmap.RANSACOptions()
     opts.random_seed, opts.max_error = seed, max_error
-    cam = pinhole_camera(K, size)
     est = pycolmap.estimate_essential_matrix(
-        x0.astype(np.float64), x1.astype(np.float64), cam, cam, opts
+        x0.astype(np.float64), x1.astype(np.float64), cam0, cam1, opts
     )
     if est is None:
         return float("inf")
@@ -70,14 +60,17 @@ def relative_pose_error(
 
 def pair_error(scene: dict, s_idx: int, t_idx: int, x_s, x_t, size) -> float:
     """The error behind the AUC of one source-target pair from its matched pixels: relative
-    pose (degrees, true intrinsics) on 3D scenes, mean corner error of the homography (pixels)
+    pose (degrees, true cameras) on 3D scenes, mean corner error of the homography (pixels)
     on homography scenes."""
     if scene.get("kind") == "homography":
         H = scene["H"].numpy()
         return homography_error(x_s, x_t, H[s_idx], H[t_idx], size)
     R, t = scene["R"].numpy(), scene["t"].numpy()
+    if "_cameras" not in scene:  # built once per scene record
+        scene["_cameras"] = scene_cameras(scene)
+    cams = scene["_cameras"]
     return relative_pose_error(
-        x_s, x_t, scene["K"].numpy(), size, R[s_idx], t[s_idx], R[t_idx], t[t_idx]
+        x_s, x_t, cams[s_idx], cams[t_idx], R[s_idx], t[s_idx], R[t_idx], t[t_idx]
     )
 
 

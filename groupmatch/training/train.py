@@ -1,14 +1,15 @@
 """Training loop of CoMatcher's multi-view modules: seeded, checkpointed, resumable.
 
-``train(config_path)`` builds (or reuses) the training and validation groups (3D synthetic scenes
-and homographies of photos, mixed by ``data.mix``), trains Source Cross, Target Cross and
+``train(config_path)`` builds (or reuses) the training and validation groups of each source that
+``data.mix`` names (3D synthetic scenes, homographies of photos, real photo sets; see
+:mod:`.batching`), trains Source Cross, Target Cross and
 CoMatcher's confidence heads with the LightGlue trunk frozen (``model.train_trunk`` unfreezes
 it) on ``train.device``, validates periodically, and writes into ``train.out_dir``::
 
     checkpoint.pt     trainable parameters, optimizer, step, RNG states, best validation
                       (weights_only loadable)
     log.jsonl         one line per logged step: loss terms and learning rate; ``val`` lines
-                      per validation kind (synthetic, homography) with AUC@5/10/20,
+                      per validation kind (synthetic, homography, real) with AUC@5/10/20,
                       precision and recall, and ``score`` (their mean AUC@5); step 0 is the
                       untrained model
     curves.png        those curves (rewritten at every validation)
@@ -21,7 +22,6 @@ uninterrupted run (on CPU).
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import time
@@ -29,104 +29,23 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from tqdm import tqdm
 
 from ..errors import GroupmatchError
 from ..models.comatcher import MULTIVIEW_PREFIXES
 from ..models.weights import select_device
+from .batching import group_batch, load_splits
+from .config import default_config, load_config
 from .curves import plot_log
-from .data import build_homography_split, build_split, group_batch, load_scene, save_atomic
 from .losses import comatcher_loss
 from .metrics import evaluate_groups
 from .model import build_model, forward_with_layers, set_trainable, trainable_state_dict
+from .records import save_atomic
 
 CHECKPOINT = "checkpoint.pt"
 EXPORT = "comatcher_mv.pt"
 BEST = "comatcher_mv_best.pt"  # the multi-view modules at the best validation score so far
 CURVES = "curves.png"
-
-default_config = {
-    "data": {
-        "root": "out/training/data",
-        "size": [320, 240],
-        "images_per_scene": 16,
-        "presets": ["occluded", "repetitive"],
-        "textures": "../shared/datasets/textures",  # beside the project root
-        "val_texture_split": 240,
-        "train_scenes": 16,
-        "train_seed": 1000,
-        "val_scenes": 6,
-        "val_seed": 900000,
-        "num_sources": [3, 4],
-        "overlap": [0.15, 0.65],
-        "overlap_kind": "pixel",  # pixel | covisibility (gt/covisibility.npy, D2-Net's)
-        "groups_per_target": 1,
-        "features": {"type": "disk", "max_keypoints": 512, "resize_max": None},
-        "max_keypoints": 256,  # per image in training and validation (best DISK scores)
-        "tracks": "true_matches",
-        # share of training groups from each source: 3D synthetic scenes, homographies of photos
-        "mix": {"synthetic": 1.0, "homography": 0.0},
-        "homography": {},  # groupmatch.training.homography.default_homography, train/val_photos
-    },
-    "model": {
-        "multiview": True,
-        "geometric": True,
-        "correlation": True,
-        "train_trunk": False,
-        "train_confidence": True,  # CoMatcher's own confidence heads (the BCE term)
-        "layers": None,  # layers whose Source/Target Cross train (None: all; e.g. [-3, -2, -1])
-        "source_window": 0,  # 0: Source Cross over all points (the paper's); K: K around each mate
-    },
-    "optim": {
-        "lr": 3.0e-4,
-        "gate_lr_scale": 10.0,
-        "weight_decay": 0.0,
-        "grad_clip": 1.0,
-        "steps": 600,
-        "warmup": 20,
-        "min_lr_factor": 0.1,
-        "alpha": 1.0,
-        "deep_supervision": True,
-        "batch_groups": 1,  # groups per step (their gradients accumulate)
-    },
-    "train": {
-        "out_dir": "out/training/run",
-        "seed": 0,
-        "num_threads": None,
-        "checkpoint_every": 50,
-        "val_every": 200,
-        "val_groups": 24,
-        "log_every": 10,
-        "log": "log.jsonl",
-        "device": "cpu",  # cpu | cuda | auto
-    },
-}
-
-
-def _merge(base: dict, new: dict) -> dict:
-    out = copy.deepcopy(base)
-    for k, v in (new or {}).items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = v
-    return out
-
-
-def load_config(path: Path | str, overrides: dict | None = None) -> dict:
-    """``default_config`` updated with the YAML file and then ``overrides`` (nested dicts)."""
-    path = Path(path)
-    if not path.is_file():
-        raise GroupmatchError(f"Training config {path} does not exist.")
-    user = yaml.safe_load(path.read_text()) or {}
-    unknown = set(user) - set(default_config)
-    if unknown:
-        raise GroupmatchError(
-            f"Unknown sections in {path}: {', '.join(sorted(unknown))} "
-            f"(expected {', '.join(default_config)})."
-        )
-    return _merge(_merge(default_config, user), overrides or {})
 
 
 def lr_factor(step: int, steps: int, warmup: int, min_factor: float) -> float:
@@ -222,22 +141,6 @@ def validate_kinds(model, val: dict[str, list[dict]], conf: dict) -> dict[str, d
         if scenes
     }
     out["score"] = float(np.mean([m["auc@5"] for m in out.values()])) if out else 0.0
-    return out
-
-
-def load_splits(dconf: dict, split: str, progress: bool) -> dict[str, list[dict]]:
-    """The scenes of ``split`` by kind (``synthetic``, ``homography``); a kind whose share in
-    ``data.mix`` is 0 is not built."""
-    mix = dconf.get("mix") or {"synthetic": 1.0}
-    unknown = set(mix) - {"synthetic", "homography"}
-    if unknown:
-        raise GroupmatchError(f"data.mix: unknown sources {sorted(unknown)}")
-    out = {}
-    if mix.get("synthetic", 0) > 0:
-        out["synthetic"] = [load_scene(p) for p in build_split(dconf, split, progress)]
-    if mix.get("homography", 0) > 0:
-        paths = build_homography_split(dconf, split, progress)
-        out["homography"] = [load_scene(p) for p in paths]
     return out
 
 

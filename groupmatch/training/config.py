@@ -1,0 +1,95 @@
+"""The training configuration: ``default_config`` merged with a YAML file and overrides."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import yaml
+
+from ..errors import GroupmatchError
+
+default_config = {
+    "data": {
+        "root": "out/training/data",
+        "size": [320, 240],
+        "images_per_scene": 16,
+        "presets": ["occluded", "repetitive"],
+        "textures": "../shared/datasets/textures",  # beside the project root
+        "val_texture_split": 240,
+        "train_scenes": 16,
+        "train_seed": 1000,
+        "val_scenes": 6,
+        "val_seed": 900000,
+        "num_sources": [3, 4],
+        "overlap": [0.15, 0.65],
+        "overlap_kind": "pixel",  # pixel | covisibility (gt/covisibility.npy, D2-Net's)
+        "groups_per_target": 1,
+        "features": {"type": "disk", "max_keypoints": 512, "resize_max": None},
+        "max_keypoints": 256,  # per image in training and validation (best DISK scores)
+        "tracks": "true_matches",
+        # share of training groups from each source: 3D synthetic scenes, homographies of photos
+        "mix": {"synthetic": 1.0, "homography": 0.0},
+        "homography": {},  # groupmatch.training.homography.default_homography, train/val_photos
+    },
+    "model": {
+        "multiview": True,
+        "geometric": True,
+        "correlation": True,
+        "train_trunk": False,
+        "train_confidence": True,  # CoMatcher's own confidence heads (the BCE term)
+        "layers": None,  # layers whose Source/Target Cross train (None: all; e.g. [-3, -2, -1])
+        "source_window": 0,  # 0: Source Cross over all points (the paper's); K: K around each mate
+    },
+    "optim": {
+        "lr": 3.0e-4,
+        "gate_lr_scale": 10.0,
+        "weight_decay": 0.0,
+        "grad_clip": 1.0,
+        "steps": 600,
+        "warmup": 20,
+        "min_lr_factor": 0.1,
+        "alpha": 1.0,
+        "deep_supervision": True,
+        "batch_groups": 1,  # groups per step (their gradients accumulate)
+    },
+    "train": {
+        "out_dir": "out/training/run",
+        "seed": 0,
+        "num_threads": None,
+        "checkpoint_every": 50,
+        "val_every": 200,
+        "val_groups": 24,
+        "log_every": 10,
+        "log": "log.jsonl",
+        "device": "cpu",  # cpu | cuda | auto
+    },
+}
+
+
+def _merge(base: dict, new: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in (new or {}).items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_config(path: Path | str, overrides: dict | None = None) -> dict:
+    """``default_config`` updated with the YAML file and then ``overrides`` (nested dicts)."""
+    path = Path(path)
+    if not path.is_file():
+        raise GroupmatchError(f"Training config {path} does not exist.")
+    user = yaml.safe_load(path.read_text()) or {}
+    unknown = set(user) - set(default_config)
+    if unknown:
+        raise GroupmatchError(
+            f"Unknown sections in {path}: {', '.join(sorted(unknown))} "
+            f"(expected {', '.join(default_config)})."
+        )
+    return _merge(_merge(default_config, user), overrides or {})
+
+
+__all__ = ["default_config", "load_config"]

@@ -1,0 +1,419 @@
+"""Training source: groups of real photos labelled from a scene's reference geometry.
+
+No real set has depth maps, so the labels come from the sparse reference points of
+``groupmatch.reference`` (``reference.h5``, triangulated with the ground-truth cameras, or a
+COLMAP model):
+
+- a keypoint within ``depth_px`` of a reference point's projection in its own image (a point
+  that image observes) has known depth;
+- its point projected into another view gives a match (the nearest keypoint within
+  ``match_px``), or unmatched when that view observes the point and no keypoint lies within
+  ``unmatched_px``, or when the point falls outside that view;
+- a keypoint whose whole epipolar segment in the other view (between its image's depth bounds)
+  passes no keypoint of that view within ``unmatched_px`` is unmatched;
+- a pair both sides of which speak must agree, each keypoint is in at most one match, and the
+  local transfer between the views (fitted to the points both observe) must not stretch one
+  direction over ``max_stretch`` times the other: on grazing surfaces and at depth edges a pixel
+  of detection error is several in the other view, and depth labels disagree there; the rest
+  is ignored (-2).
+
+Groups: a target with 2-4 sources whose co-visibility with it (``tracks.track_covisibility`` of
+the reference points, the pipeline's definition) lies in ``overlap``; the sources' tracks are
+built as inference builds them (``records.inference_tracks``). One cache ``groups.pt`` per
+scene, in :mod:`.records`' layout (``kind`` "real", per-image ``cameras``, ``R``, ``t``).
+Scenes are split by name (``data.real.train_scenes`` / ``val_scenes``).
+"""
+
+from __future__ import annotations
+
+import functools
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import torch
+from scipy.spatial import cKDTree
+
+from ..errors import GroupmatchError
+from ..features import extract
+from ..io import list_feature_names, read_features
+from ..reference import (
+    REFERENCE,
+    gt_reference,
+    normalized,
+    point_ids_per_image,
+    project,
+    read_reference,
+    reference_covisibility,
+)
+from .records import (
+    CACHE,
+    camera_record,
+    feature_record,
+    inference_tracks,
+    label_group,
+    pick_groups,
+    save_atomic,
+)
+
+UNKNOWN, UNMATCHED = -2, -1
+
+default_real = {
+    "datasets": "../shared/datasets/real",  # beside the project root
+    "cache": "out/real",  # per scene: feature files, reference.h5, groups.pt
+    "train_scenes": [],
+    "val_scenes": [],
+    "features": {"type": "disk", "max_keypoints": 2048, "resize_max": None},
+    "reference": {},  # groupmatch.reference.default_reference
+    "depth_px": 2.0,
+    "match_px": 3.0,
+    "unmatched_px": 5.0,
+    "depth_margin": 1.5,  # depth bounds: the 1st-99th percentile of the image's points, widened
+    "segment_samples": 64,
+    "max_stretch": 2.0,
+    "no_epipolar_scenes": [],  # only the point rule labels unmatched (a moving background)
+    "groups_per_target": 1,
+    "seed": 7000,
+}
+
+
+class View:
+    """One image of a scene for labelling: keypoints (N, 2), camera and pose, the reference
+    point of each keypoint (N,) (-1: none), the points it observes (bool over all points)
+    and its depth bounds; ``X`` (P, 3) the reference points. ``lifted`` (N, 3): each keypoint
+    with a point, on its own ray at that point's depth (NaN for the others)."""
+
+    def __init__(self, kpts, camera, R, t, point, observes, bounds, X):
+        self.X = X
+        self.kpts = np.asarray(kpts, np.float64)
+        self.camera, self.R, self.t = camera, np.asarray(R), np.asarray(t)
+        self.point, self.observes, self.bounds = point, observes, bounds
+        self.size = (int(camera.width), int(camera.height))
+        self.lifted = np.full((len(self.kpts), 3), np.nan)
+        has = np.flatnonzero(point >= 0)
+        if len(has):
+            z = (X[point[has]] @ self.R.T + self.t)[:, 2]
+            xn = normalized(camera, self.kpts[has])
+            self.lifted[has] = (np.c_[xn, np.ones(len(has))] * z[:, None] - self.t) @ self.R
+
+
+def keypoint_points(kpts: np.ndarray, uv: np.ndarray, ids: np.ndarray, max_px: float) -> np.ndarray:
+    """Per keypoint (N,) the id of the point whose projection uv (P, 2) is its mutual nearest
+    within ``max_px``, or -1."""
+    out = np.full(len(kpts), -1, np.int64)
+    ok = np.isfinite(uv).all(1)
+    if not ok.any() or len(kpts) == 0:
+        return out
+    uv, ids = uv[ok], ids[ok]
+    d, nn = cKDTree(kpts).query(uv, distance_upper_bound=max_px)
+    hit = np.isfinite(d)
+    back = cKDTree(uv).query(kpts[nn[hit]])[1]
+    mutual = back == np.flatnonzero(hit)
+    out[nn[hit][mutual]] = ids[hit][mutual]
+    return out
+
+
+def _inside(uv: np.ndarray, size) -> np.ndarray:
+    w, h = size
+    with np.errstate(invalid="ignore"):
+        return (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+
+
+def _normalized_extent(camera: pycolmap.Camera) -> float:
+    """The largest |x|, |y| of the image border in normalized coordinates (with a margin): a
+    guard against distortion models that fold far-away points back into the image."""
+    w, h = camera.width, camera.height
+    s = np.linspace(0, 1, 17)
+    border = np.concatenate(
+        [np.c_[s * w, 0 * s], np.c_[s * w, 0 * s + h], np.c_[0 * s, s * h], np.c_[0 * s + w, s * h]]
+    )
+    return 1.2 * float(np.abs(normalized(camera, border)).max())
+
+
+def _project_guarded(view: View, X: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) of X in ``view``; NaN behind it or well outside its field of view."""
+    Xc = X @ view.R.T + view.t
+    uv = np.full((len(X), 2), np.nan)
+    front = Xc[:, 2] > 1e-9
+    xn = Xc[front, :2] / Xc[front, 2:]
+    lim = _normalized_extent(view.camera)
+    ok = np.zeros(len(X), bool)
+    ok[np.flatnonzero(front)[(np.abs(xn) <= lim).all(1)]] = True
+    if ok.any():
+        uv[ok] = view.camera.img_from_cam(Xc[ok])
+    return uv
+
+
+def epipolar_far(a: View, b: View, radius: float, samples: int = 64) -> np.ndarray:
+    """(N_a,) bool: no keypoint of ``b`` lies within ``radius`` px of the keypoint's epipolar
+    segment in b (its ray between a's depth bounds, sampled uniformly in inverse depth; the
+    radius grows by half the largest sample spacing)."""
+    n = len(a.kpts)
+    if n == 0:
+        return np.zeros(0, bool)
+    if len(b.kpts) == 0:
+        return np.ones(n, bool)
+    xn = normalized(a.camera, a.kpts)
+    z = 1.0 / np.linspace(1.0 / a.bounds[0], 1.0 / a.bounds[1], samples)
+    Xc = np.c_[xn, np.ones(n)][:, None, :] * z[None, :, None]  # (N, S, 3) in a's frame
+    Xw = (Xc - a.t) @ a.R  # R^T (x - t)
+    uv = _project_guarded(b, Xw.reshape(-1, 3)).reshape(n, samples, 2)
+    inside = _inside(uv.reshape(-1, 2), b.size).reshape(n, samples)
+    step = np.linalg.norm(np.diff(uv, axis=1), axis=-1)
+    step = np.where(inside[:, 1:] & inside[:, :-1], step, 0.0)
+    reach = radius + 0.5 * np.nan_to_num(step, nan=0.0).max(1)
+    dist = np.full((n, samples), np.inf)
+    if inside.any():
+        dist[inside] = cKDTree(b.kpts).query(uv[inside])[0]
+    return ~(dist <= reach[:, None]).any(1)
+
+
+def _verdicts(a: View, b: View, match_px: float, unmatched_px: float):
+    """Per keypoint of a (N_a,): the keypoint of b it lands on (lifted at its point's depth),
+    UNMATCHED or UNKNOWN."""
+    out = np.full(len(a.kpts), UNKNOWN, np.int64)
+    has = np.flatnonzero(a.point >= 0)
+    if len(has) == 0:
+        return out
+    p = a.point[has]
+    uv = _project_guarded(b, a.lifted[has])
+    inside = _inside(uv, b.size)
+    observed = b.observes[p]
+    out[has[~inside]] = UNMATCHED  # out of b's view (or behind it)
+    look = observed & inside
+    if look.any() and len(b.kpts):
+        d, nn = cKDTree(b.kpts).query(uv[look])
+        rows = has[look]
+        out[rows[d < match_px]] = nn[d < match_px]
+        out[rows[d > unmatched_px]] = UNMATCHED
+    elif look.any():
+        out[has[look]] = UNMATCHED
+    return out
+
+
+def transfer_stretch(
+    src: np.ndarray, dst: np.ndarray, query: np.ndarray, k: int = 8, radius: float = 30.0
+) -> np.ndarray:
+    """(Q,) anisotropy of the local image-to-image transfer at each query pixel (Q, 2): the
+    ratio of the singular values of the affine map fitted (least squares) to the ``k``
+    nearest points within ``radius`` px, positions src (P, 2) in this view and dst (P, 2) in
+    the other; inf with fewer than 4 such points or a degenerate fit. Large on grazing
+    surfaces and across depth edges, where a pixel of detection error becomes several in
+    the other view."""
+    out = np.full(len(query), np.inf)
+    if len(src) < 4 or len(query) == 0:
+        return out
+    d, nn = cKDTree(src).query(query, k=min(k, len(src)), distance_upper_bound=radius)
+    valid = np.isfinite(d)
+    enough = valid.sum(1) >= 4
+    if not enough.any():
+        return out
+    nn, w = np.where(valid, nn, 0)[enough], valid[enough].astype(np.float64)[..., None]
+    x, y = src[nn], dst[nn]  # (Q, k, 2)
+    cx = (w * x).sum(1, keepdims=True) / w.sum(1, keepdims=True)
+    cy = (w * y).sum(1, keepdims=True) / w.sum(1, keepdims=True)
+    x, y = (x - cx) * w, (y - cy) * w
+    xtx = np.einsum("qki,qkj->qij", x, x) + 1e-9 * np.eye(2)
+    A = np.linalg.solve(xtx, np.einsum("qki,qkj->qij", x, y))
+    sv = np.linalg.svd(A, compute_uv=False)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = sv[:, 0] / sv[:, 1]
+    out[np.flatnonzero(enough)] = np.where(np.isfinite(ratio), ratio, np.inf)
+    return out
+
+
+def sparse_labels(
+    a: View,
+    b: View,
+    match_px: float = 3.0,
+    unmatched_px: float = 5.0,
+    samples: int = 64,
+    epipolar: bool = True,
+    max_stretch: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Labels of views a and b (:func:`scene_views`), as the module docstring says: matches
+    (K, 2), unmatched_a (U,), unmatched_b (V,) (the shape of
+    ``synthetic.geometry.true_matches``)."""
+    va = _verdicts(a, b, match_px, unmatched_px)
+    vb = _verdicts(b, a, match_px, unmatched_px)
+    # candidate pairs from either side; the other side must not contradict
+    cand = {(int(i), int(j)) for i, j in zip(np.flatnonzero(va >= 0), va[va >= 0], strict=True)}
+    cand |= {(int(i), int(j)) for j, i in zip(np.flatnonzero(vb >= 0), vb[vb >= 0], strict=True)}
+    cand = [(i, j) for i, j in cand if va[i] in (j, UNKNOWN) and vb[j] in (i, UNKNOWN)]
+    use_a = np.bincount([i for i, _ in cand], minlength=len(a.kpts))
+    use_b = np.bincount([j for _, j in cand], minlength=len(b.kpts))
+    matches = np.array(
+        sorted((i, j) for i, j in cand if use_a[i] == 1 and use_b[j] == 1), np.int64
+    ).reshape(-1, 2)
+    if max_stretch and len(matches):
+        # the transfer at the match from the points both views observe
+        common = np.flatnonzero(a.observes & b.observes)
+        ua, ub = _project_guarded(a, a.X[common]), _project_guarded(b, a.X[common])
+        ok = np.isfinite(ua).all(1) & np.isfinite(ub).all(1)
+        stretch = transfer_stretch(ua[ok], ub[ok], a.kpts[matches[:, 0]])
+        matches = matches[stretch <= max_stretch]
+    # a keypoint claimed by the other side is not unmatched
+    claimed_a = np.zeros(len(a.kpts), bool)
+    claimed_a[vb[vb >= 0]] = True
+    claimed_b = np.zeros(len(b.kpts), bool)
+    claimed_b[va[va >= 0]] = True
+    un_a, un_b = (va == UNMATCHED) & ~claimed_a, (vb == UNMATCHED) & ~claimed_b
+    if epipolar:
+        un_a |= epipolar_far(a, b, unmatched_px, samples) & (va == UNKNOWN) & ~claimed_a
+        un_b |= epipolar_far(b, a, unmatched_px, samples) & (vb == UNKNOWN) & ~claimed_b
+    un_a[matches[:, 0]] = False
+    un_b[matches[:, 1]] = False
+    return matches, np.flatnonzero(un_a), np.flatnonzero(un_b)
+
+
+def near_depth_edge(uv: np.ndarray, z: np.ndarray, radius: float, tol: float) -> np.ndarray:
+    """(P,) bool: a projected point (uv (P, 2), depth z (P,)) has a neighbour within
+    ``radius`` px whose depth differs by more than ``tol`` (relative): near an occlusion edge,
+    where a keypoint beside it may lie on the other surface."""
+    out = np.zeros(len(uv), bool)
+    ok = np.flatnonzero(np.isfinite(uv).all(1))
+    if len(ok) < 2:
+        return out
+    tree = cKDTree(uv[ok])
+    for a, nbrs in enumerate(tree.query_ball_point(uv[ok], radius)):
+        zn = z[ok][nbrs]
+        out[ok[a]] = bool((np.abs(zn / z[ok[a]] - 1) > tol).any())
+    return out
+
+
+def scene_views(
+    ref: dict,
+    kpts: list[np.ndarray],
+    depth_px: float,
+    margin: float,
+    edge_px: float = 0.0,
+    edge_tol: float = 0.05,
+) -> list[View]:
+    """Views of the reference's images with the keypoints ``kpts`` (one array per image);
+    with ``edge_px`` > 0, points near a depth edge (:func:`near_depth_edge`) give no depth."""
+    X = ref["points3D"]
+    ids = point_ids_per_image(ref)
+    views = []
+    for i, (camera, k) in enumerate(zip(ref["cameras"], kpts, strict=True)):
+        R, t = ref["R"][i], ref["t"][i]
+        uv, z = project(camera, R, t, X[ids[i]])
+        observes = np.zeros(len(X), bool)
+        observes[ids[i]] = True
+        usable = ~near_depth_edge(uv, z, edge_px, edge_tol) if edge_px > 0 else slice(None)
+        point = keypoint_points(np.asarray(k, np.float64), uv[usable], ids[i][usable], depth_px)
+        if len(z):
+            lo, hi = np.percentile(z[z > 0], [1, 99])
+            bounds = (lo / margin, hi * margin)
+        else:
+            bounds = (1e-3, 1e3)
+        views.append(View(k, camera, R, t, point, observes, bounds, X))
+    return views
+
+
+def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Path:
+    """Features, reference geometry and label cache of one real scene (each skipped when done).
+    Returns the cache path."""
+    rconf = {**default_real, **(conf.get("real") or {})}
+    src = Path(rconf["datasets"]) / scene
+    out = Path(rconf["cache"]) / scene
+    cache = out / CACHE
+    if cache.is_file():
+        return cache
+    if not (src / "images").is_dir():
+        raise GroupmatchError(f"{src / 'images'} does not exist: check data.real.datasets")
+    out.mkdir(parents=True, exist_ok=True)
+    fconf = dict(rconf["features"])
+    kind = fconf["type"]
+    extract(src / "images", out / f"{kind}.h5", fconf, progress=progress)
+    refconf = dict(rconf["reference"])
+    if not (out / REFERENCE).is_file():
+        if not (src / "gt").is_dir():
+            raise GroupmatchError(
+                f"{out / REFERENCE} is missing and {src} has no gt/: build its COLMAP reference "
+                "first (benchmarks/build_real_reference.py)"
+            )
+        for other in refconf.get("features", ["sift", "disk"]):
+            if other != kind:
+                extract(src / "images", out / f"{other}.h5", {"type": other, "resize_max": None})
+        gt_reference(src, out, refconf)
+    ref = read_reference(out / REFERENCE)
+    have = set(list_feature_names(out / f"{kind}.h5"))
+    keep = [i for i, n in enumerate(ref["names"]) if n in have and ref["registered"][i]]
+    feats = [read_features(out / f"{kind}.h5", ref["names"][i]) for i in keep]
+    sub = {**ref, "names": [ref["names"][i] for i in keep]}
+    sub["cameras"] = [ref["cameras"][i] for i in keep]
+    sub["R"], sub["t"] = ref["R"][keep], ref["t"][keep]
+    remap = np.full(len(ref["names"]), -1)
+    remap[keep] = np.arange(len(keep))
+    obs = remap[ref["obs_image"]] >= 0
+    sub["obs_image"], sub["obs_point"] = remap[ref["obs_image"][obs]], ref["obs_point"][obs]
+    views = scene_views(
+        sub, [f["keypoints"] for f in feats], rconf["depth_px"], rconf["depth_margin"]
+    )
+    epipolar = scene not in rconf["no_epipolar_scenes"]
+
+    @functools.cache
+    def labels(i, j):
+        return sparse_labels(
+            views[i], views[j], rconf["match_px"], rconf["unmatched_px"],
+            rconf["segment_samples"], epipolar, rconf["max_stretch"],
+        )  # fmt: skip
+
+    overlap = reference_covisibility(sub)
+    rng = np.random.default_rng(seed)
+    groups = pick_groups(
+        overlap,
+        rng,
+        tuple(conf["num_sources"]),
+        tuple(conf["overlap"]),
+        rconf["groups_per_target"],
+    )
+    source_tracks = inference_tracks(feats, sub["cameras"])
+    out_groups = []
+    for k, (t, s) in enumerate(groups):
+        out_groups.append(label_group(feats, t, s, labels, source_tracks))
+        if progress and (k + 1) % 20 == 0:
+            print(f"[real {scene}] {k + 1}/{len(groups)} groups", flush=True)
+    data = {
+        "kind": "real",
+        "scene": scene,
+        "names": sub["names"],
+        "cameras": [camera_record(c) for c in sub["cameras"]],
+        "R": torch.from_numpy(np.asarray(sub["R"])),
+        "t": torch.from_numpy(np.asarray(sub["t"])),
+        "features": [feature_record(f) for f in feats],
+        "groups": out_groups,
+    }
+    return save_atomic(data, cache)
+
+
+def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
+    """Build (or reuse) the label caches of the real scenes of ``split`` (``data.real.
+    {split}_scenes``); returns their paths."""
+    rconf = {**default_real, **(conf.get("real") or {})}
+    scenes = list(rconf[f"{split}_scenes"])
+    if not scenes:
+        raise GroupmatchError(f"data.real.{split}_scenes is empty: name the scenes of the split")
+    overlap = set(rconf["train_scenes"]) & set(rconf["val_scenes"])
+    if overlap:
+        raise GroupmatchError(f"data.real: scenes in both splits: {', '.join(sorted(overlap))}")
+    out = []
+    for k, scene in enumerate(scenes):
+        seed = int(rconf["seed"]) + zlib.crc32(scene.encode()) % 100000  # stable per scene
+        out.append(build_scene(scene, conf, seed, progress))
+        if progress:
+            print(f"[real {split}] {k + 1}/{len(scenes)} {scene} done", flush=True)
+    return out
+
+
+__all__ = [
+    "View",
+    "build_scene",
+    "build_split",
+    "default_real",
+    "epipolar_far",
+    "keypoint_points",
+    "scene_views",
+    "sparse_labels",
+]

@@ -1,0 +1,210 @@
+"""Reference geometry from known cameras, sparse labels from it, and the real-group source."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pycolmap
+import pytest
+
+from groupmatch.features import extract
+from groupmatch.io import read_features
+from groupmatch.reference import (
+    dlt,
+    epipolar_distance,
+    gt_reference,
+    read_reference,
+    reference_covisibility,
+    triangulate_tracks,
+    view_pairs,
+)
+from groupmatch.synthetic import synthesize
+from groupmatch.synthetic.geometry import load_ground_truth, true_matches_from_gt
+from groupmatch.training.real import scene_views, sparse_labels, transfer_stretch
+
+
+def _look_at(centre, target=(0.0, 0.0, 0.0)):
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return R, -R @ centre
+
+
+def _ring(n=4, radius=5.0, step_deg=15.0):
+    poses = [
+        _look_at(radius * np.array([np.sin(a), 0.0, -np.cos(a)]))
+        for a in np.radians(step_deg * np.arange(n))
+    ]
+    R, t = (np.stack(x) for x in zip(*poses, strict=True))
+    cam = pycolmap.Camera(model="PINHOLE", width=640, height=480, params=[500, 500, 320, 240])
+    return [cam] * n, R, t
+
+
+def _pixels(cam, R, t, X):
+    return cam.img_from_cam(X @ R.T + t)
+
+
+def test_dlt_and_triangulation_recover_points_and_drop_a_bad_observation():
+    cams, R, t = _ring()
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (5, 3))
+    obs_image = np.repeat(np.arange(4), 5)
+    obs_xy = np.concatenate([_pixels(cams[i], R[i], t[i], X) for i in range(4)])
+    tracks = [np.arange(p, 20, 5) for p in range(5)]  # point p in every image
+    P = np.concatenate([R, t[:, :, None]], 2)
+    xn = np.stack([cams[0].cam_from_img(obs_xy[tr]) for tr in tracks])
+    np.testing.assert_allclose(dlt(xn, P[None].repeat(5, 0)), X, atol=1e-9)
+    # point 0 is 6 px off in image 2: that observation goes, the rest triangulate exactly
+    obs_xy[10] += [6.0, 0.0]
+    pts, kept, err, ang = triangulate_tracks(tracks, obs_image, obs_xy, cams, R, t, 1.0, 3, 2.0)
+    assert len(pts) == 5 and sorted(len(k) for k in kept) == [3, 4, 4, 4, 4]
+    short = [k for k in kept if len(k) == 3][0]
+    assert 10 not in short
+    np.testing.assert_allclose(np.sort(pts, 0), np.sort(X, 0), atol=1e-6)
+    assert err.max() < 1e-6 and ang.min() > 25  # rays 15 degrees apart, 3+ views
+    # the angle test: cameras 0.5 degrees apart give no point
+    cams_n, R_n, t_n = _ring(step_deg=0.5)
+    xy_n = np.concatenate([_pixels(cams_n[i], R_n[i], t_n[i], X) for i in range(4)])
+    assert len(triangulate_tracks(tracks, obs_image, xy_n, cams_n, R_n, t_n, 1.0, 3, 2.0)[0]) == 0
+
+
+def test_epipolar_distance_and_view_pairs():
+    cams, R, t = _ring(n=6, step_deg=20.0)
+    X = np.array([[0.2, -0.1, 0.3]])
+    x0 = cams[0].cam_from_img(_pixels(cams[0], R[0], t[0], X))
+    x1 = cams[1].cam_from_img(_pixels(cams[1], R[1], t[1], X) + [0.0, 4.0])
+    R01, t01 = R[1] @ R[0].T, t[1] - R[1] @ R[0].T @ t[0]
+    d = epipolar_distance(x0, x1, R01, t01, 500.0, 500.0)
+    assert 1.0 < d[0] < 4.0  # 4 px off across a near-horizontal epipolar line
+    x1_true = cams[1].cam_from_img(_pixels(cams[1], R[1], t[1], X))
+    assert epipolar_distance(x0, x1_true, R01, t01, 500.0, 500.0)[0] < 1e-9
+    # each view with its 2 nearest views under 45 degrees: neighbours on the ring
+    assert view_pairs(R, 2, 45.0) == [(0, 1), (0, 2), (1, 2), (2, 3), (3, 4), (3, 5), (4, 5)]
+    assert view_pairs(R, 3, 15.0) == []  # every neighbour is 20 degrees away
+
+
+def test_transfer_stretch_of_affine_maps():
+    rng = np.random.default_rng(1)
+    src = rng.uniform(0, 100, (50, 2))
+    q = np.array([[50.0, 50.0], [500.0, 500.0]])
+    iso = transfer_stretch(src, 2.0 * src + 7, q)
+    aniso = transfer_stretch(src, src * [3.0, 1.0], q)
+    assert iso[0] == pytest.approx(1.0) and aniso[0] == pytest.approx(3.0)
+    assert np.isinf(iso[1])  # no point within the radius
+
+
+@pytest.fixture(scope="module")
+def labelled_scene(tmp_path_factory, one_thread):
+    """A synthetic scene (depth maps exist) with SIFT and DISK features and its reference
+    geometry from the true cameras, as a real scene gets it. Seed 21 was not used to choose
+    the thresholds."""
+    scene = tmp_path_factory.mktemp("real") / "synth-easy"
+    synthesize(scene, 8, 21, "easy", None, (640, 480))
+    names = sorted(p.name for p in (scene / "images").glob("*.png"))
+    extract(scene / "images", scene / "sift.h5", {"type": "sift", "resize_max": None}, names,
+            progress=False)  # fmt: skip
+    disk = {"type": "disk", "max_keypoints": 1024, "resize_max": None}
+    extract(scene / "images", scene / "disk.h5", disk, names, progress=False)
+    gt_reference(scene, scene)
+    return scene
+
+
+def test_reference_points_agree_with_the_depth_maps(labelled_scene):
+    ref = read_reference(labelled_scene / "reference.h5")
+    assert ref["source"] == "gt" and ref["stats"]["disk"]["points"] > 500
+    assert ref["stats"]["sift"]["points"] > 500
+    gt = load_ground_truth(labelled_scene)
+    errors = []
+    for i, name in enumerate(ref["names"]):
+        depth = gt[name]["depth"]()
+        sel = ref["obs_image"] == i
+        X = ref["points3D"][ref["obs_point"][sel]]
+        z = X @ gt[name]["R"][2] + gt[name]["t"][2]
+        from groupmatch.synthetic.geometry import sample_depth
+
+        true = sample_depth(depth, ref["obs_xy"][sel].astype(np.float64))
+        ok = np.isfinite(true)
+        errors.append(np.abs(z[ok] / true[ok] - 1))
+    errors = np.concatenate(errors)
+    assert np.median(errors) < 0.005 and np.mean(errors < 0.02) > 0.95
+    O = reference_covisibility(ref)
+    assert np.allclose(O, O.T) and np.all(np.diag(O) == 1) and 0 < O[0, 1] < 1
+
+
+def test_sparse_labels_agree_with_depth_labels(labelled_scene):
+    """The item of the training issue: positives precise to 0.98 against depth labels."""
+    ref = read_reference(labelled_scene / "reference.h5")
+    gt = load_ground_truth(labelled_scene)
+    names = ref["names"]
+    feats = [read_features(labelled_scene / "disk.h5", n) for n in names]
+    views = scene_views(ref, [f["keypoints"] for f in feats], 2.0, 1.5)
+    positives = correct = dense = negatives = wrong_negatives = 0
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            m, ua, ub = sparse_labels(views[i], views[j])
+            kp_i, kp_j = feats[i]["keypoints"], feats[j]["keypoints"]
+            dm, _, _ = true_matches_from_gt(gt, names[i], names[j], kp_i, kp_j)
+            true = {tuple(x) for x in dm}
+            positives += len(m)
+            correct += sum(tuple(x) in true for x in m)
+            dense += len(dm)
+            negatives += len(ua) + len(ub)
+            wrong_negatives += np.isin(ua, dm[:, 0]).sum() + np.isin(ub, dm[:, 1]).sum()
+    precision, recall = correct / positives, correct / dense
+    print(
+        f"sparse labels: precision {precision:.4f}, recall {recall:.3f} of {dense} depth "
+        f"matches; {negatives} unmatched, {wrong_negatives} of them matched by depth"
+    )
+    assert precision >= 0.98
+    assert recall > 0.5
+    assert wrong_negatives <= 0.01 * negatives and negatives > 1000
+
+
+def test_real_source_builds_groups_in_the_record_layout(labelled_scene, tmp_path):
+    from groupmatch.training.batching import group_batch, load_scene
+    from groupmatch.training.metrics import evaluate_groups
+    from groupmatch.training.real import build_split
+
+    datasets, cache = tmp_path / "datasets", tmp_path / "cache"
+    (datasets / "s").mkdir(parents=True)
+    for sub in ("images", "gt"):
+        (datasets / "s" / sub).symlink_to(labelled_scene / sub)
+    # the scene's features and reference are reused: build_split computes only the labels
+    (cache / "s").mkdir(parents=True)
+    for f in ("disk.h5", "sift.h5", "reference.h5"):
+        shutil.copy(labelled_scene / f, cache / "s" / f)
+    conf = {
+        "num_sources": [2, 2],
+        "overlap": [0.1, 0.7],
+        "real": {
+            "datasets": str(datasets),
+            "cache": str(cache),
+            "train_scenes": ["s"],
+            "val_scenes": [],
+            "features": {"type": "disk", "max_keypoints": 1024, "resize_max": None},
+        },
+    }
+    (path,) = build_split(conf, "train", progress=False)
+    scene = load_scene(path)
+    assert scene["kind"] == "real" and scene["groups"]
+    assert [c["model"] for c in scene["cameras"]] == ["PINHOLE"] * 8
+    ref = read_reference(cache / "s" / "reference.h5")
+    O = reference_covisibility(ref)
+    for g in scene["groups"]:
+        assert len(g["sources"]) == 2 and g["target"] not in g["sources"]
+        assert all(0.1 <= O[g["target"], s] <= 0.7 for s in g["sources"])
+        assert (g["labels0"][0] >= 0).sum() > 10 and (g["labels0"][0] == -1).sum() > 10
+    batch = group_batch(scene, scene["groups"][0], 256)
+    assert batch["labels0"].shape[0] == 2 and batch["keypoints_s"].shape[1] <= 256
+
+    # the metrics read the per-image cameras: the labelled matches give poses near the truth
+    def oracle(data):
+        return data["labels0"].clamp(min=-1)
+
+    metrics = evaluate_groups(oracle, [scene], max_groups=2)
+    assert metrics["precision"] == 100.0 and metrics["auc@5"] > 50
+    with pytest.raises(Exception, match="val_scenes is empty"):
+        build_split(conf, "val", progress=False)
