@@ -13,7 +13,9 @@ Methods: ``colmap`` (pycolmap extract_features + match_exhaustive + incremental_
 default ``group``). All runs use the same known camera and seed. ``--weights FILE`` gives the
 CoMatcher runs a multi-view file (``reconstruct --weights``); ``--suffix`` names their folders
 apart (``disk_comatcher_SUFFIX``), e.g. ``--methods disk+comatcher --reuse-features --weights
-out/training/v2/run_late/comatcher_mv_best.pt --suffix v2``.
+out/training/v2/run_late/comatcher_mv_best.pt --suffix v2``; ``--weights untrained`` gives zero
+gates, ``--no-correlation`` the blocks without the multi-view correlation. ``kangaroo-wide`` and
+``milk-wide`` are wide-baseline subsets of the real validation sets (tuning data).
 """
 
 from __future__ import annotations
@@ -44,9 +46,45 @@ SYNTH_SCENES = {
     "synth-occluded-wide": ("occluded", 24, 11, 25.0),
     "synth-repetitive-wide": ("repetitive", 24, 11, 25.0),
 }
-# Scenes for choosing settings (not run by default): other renders of the same presets.
+# Scenes for choosing settings (not run by default): other renders of the same presets, and
+# wide-baseline subsets of the real validation sets (../shared/datasets/real: name -> set), every
+# view 20-40 degrees from its nearest (reference.wide_baseline_subset), at most 16.
 TUNE_SCENES = {"synth-occluded-seed1": ("occluded", 30, 1, None)}
-RENDERED_SCENES = {**SYNTH_SCENES, **TUNE_SCENES}
+REAL_WIDE_SCENES = {"kangaroo-wide": "kangaroo", "milk-wide": "milk"}
+RENDERED_SCENES = {**SYNTH_SCENES, **TUNE_SCENES, **REAL_WIDE_SCENES}
+
+
+def real_wide_subset(name: str, work: Path) -> Path:
+    """The folder of a wide-baseline subset of a real set: ``images/`` (links) and ``gt/``
+    (the set's cameras.txt, its images.txt lines of the chosen views, no points)."""
+    from groupmatch.reference import load_gt, wide_baseline_subset
+
+    src, out = DATASETS / "real" / REAL_WIDE_SCENES[name], work / name
+    if (out / "gt" / "images.txt").is_file():
+        return out
+    names = sorted(p.name for p in (src / "images").iterdir())
+    _, R, _ = load_gt(src / "gt", names)
+    keep = {names[k] for k in wide_baseline_subset(R)}
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "gt").mkdir(exist_ok=True)
+    for n in sorted(keep):
+        link = out / "images" / n
+        if not link.exists():
+            link.symlink_to((src / "images" / n).resolve())
+    # two lines per image, a pose and its (possibly empty) points
+    lines = [ln for ln in (src / "gt" / "images.txt").read_text().splitlines() if ln[:1] != "#"]
+    kept, k = [], 0
+    while k < len(lines):
+        if lines[k].strip():
+            if " ".join(lines[k].split()[9:]) in keep:
+                kept += [lines[k], lines[k + 1] if k + 1 < len(lines) else ""]
+            k += 2
+        else:
+            k += 1
+    shutil.copyfile(src / "gt" / "cameras.txt", out / "gt" / "cameras.txt")
+    (out / "gt" / "points3D.txt").write_text("")
+    (out / "gt" / "images.txt").write_text("\n".join(kept) + "\n")
+    return out
 
 
 def known_camera(gt_dir: Path) -> tuple[str | None, str | None]:
@@ -65,6 +103,9 @@ def known_camera(gt_dir: Path) -> tuple[str | None, str | None]:
 
 
 def scene_dirs(name: str, work: Path) -> tuple[Path, Path]:
+    if name in REAL_WIDE_SCENES:
+        out = real_wide_subset(name, work)
+        return out / "images", out / "gt"
     if name in RENDERED_SCENES:
         preset, n, seed, spacing = RENDERED_SCENES[name]
         out = work / name
@@ -127,6 +168,7 @@ def run_groupmatch(
     max_keypoints: int | None,
     features_from: Path | None,
     weights: Path | None = None,
+    correlation: bool = True,
 ) -> dict:
     features, matcher = method.split("+")
     matcher, _, score_norm = matcher.partition("@")
@@ -135,7 +177,11 @@ def run_groupmatch(
         None,
         {
             "features": {"type": features, "resize_max": max_side, "max_keypoints": max_keypoints},
-            "matcher": {"type": matcher, "weights": str(weights) if weights else None},
+            "matcher": {
+                "type": matcher,
+                "weights": str(weights) if weights else None,
+                "correlation": correlation,
+            },
             "camera": {"model": model, "params": params},
             "grouping": {"score_norm": score_norm or "group"},
         },
@@ -178,6 +224,9 @@ def main() -> None:
     )
     parser.add_argument("--weights", type=Path, help="multi-view file for the CoMatcher methods")
     parser.add_argument("--suffix", help="appended to the CoMatcher methods' folder names")
+    parser.add_argument(
+        "--no-correlation", action="store_true", help="CoMatcher's blocks without the correlation"
+    )
     args = parser.parse_args()
 
     rows = []
@@ -212,6 +261,7 @@ def main() -> None:
                     args.max_keypoints,
                     features_of.get(kind),
                     args.weights if comatcher else None,
+                    not args.no_correlation,
                 )
                 features_of.setdefault(kind, out / "features.h5")
             wall = time.perf_counter() - start

@@ -60,6 +60,9 @@ class MatcherConfig:
     # another checkpoint; CoMatcher: None, the trained file that ships; "untrained", zero gates
     weights: str | None = None
     batch_size: int = 8
+    # CoMatcher: the multi-view correlation (a source point's attention to the target where it is
+    # unsure, steered by its track mates); False runs the blocks alone
+    correlation: bool = True
 
 
 @dataclass

@@ -343,6 +343,7 @@ def make_comatcher(config: Config):
         mv_weights=path,
         device=select_device(config.device),
         filter_threshold=config.matcher.filter_threshold,
+        correlation=config.matcher.correlation,
     )
 
 

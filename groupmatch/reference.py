@@ -139,6 +139,38 @@ def view_pairs(R: np.ndarray, k: int, max_angle: float) -> list[tuple[int, int]]
     return sorted(pairs)
 
 
+def wide_baseline_subset(
+    R: np.ndarray,
+    min_angle: float = 20.0,
+    max_angle: float = 40.0,
+    max_views: int = 16,
+    min_views: int = 8,
+) -> list[int]:
+    """Indices of a subset of views whose neighbours are ``min_angle``-``max_angle`` degrees
+    apart (optical axes): from view 0, the view nearest the chosen ones among those at least
+    ``min_angle`` from all of them, while it is within ``max_angle`` and fewer than
+    ``max_views`` are chosen. A capture that ``min_views`` views at that spacing cannot span
+    is subsampled at 2 degrees less, down to half of ``min_angle``."""
+    axes = R[:, 2, :]
+    angle = np.degrees(np.arccos(np.clip(axes @ axes.T, -1, 1)))
+    spacing = min_angle
+    while True:
+        chosen = [0]
+        while len(chosen) < max_views:
+            nearest = angle[:, chosen].min(1)
+            nearest[chosen] = -1
+            allowed = np.flatnonzero(nearest >= spacing)
+            if len(allowed) == 0:
+                break
+            best = int(allowed[np.argmin(nearest[allowed])])
+            if nearest[best] > max_angle:
+                break
+            chosen.append(best)
+        if len(chosen) >= min_views or spacing - 2 < min_angle / 2:
+            return sorted(chosen)
+        spacing -= 2
+
+
 def relative_pose(R0, t0, R1, t1) -> tuple[np.ndarray, np.ndarray]:
     """cam1_from_cam0 (R, t)."""
     R = R1 @ R0.T
@@ -392,6 +424,117 @@ def gt_reference(scene_dir: Path, out_dir: Path, conf: dict | None = None) -> Pa
     return path
 
 
+default_colmap = {
+    "camera_mode": "single",  # single | per_image (internet photos: one camera each)
+    "camera_model": "SIMPLE_RADIAL",
+    "camera_params": "",  # a prior "f,cx,cy,k" at the stored size, or empty
+    "max_num_features": 8192,
+    "num_threads": -1,  # every core for the mapper (its models vary slightly with threads)
+}
+
+
+def colmap_reference(scene_dir: Path, out_dir: Path, conf: dict | None = None) -> Path:
+    """``out_dir/reference.h5`` of a scene without ground truth: COLMAP's SIFT pipeline at the
+    stored resolution (extraction, exhaustive matching and verification, incremental mapping;
+    pycolmap on the CPU), its largest model converted. The work is kept in ``out_dir/colmap``
+    (database, models), each step skipped when done."""
+    from .mapping import mapper_options
+
+    conf = {**default_colmap, **(conf or {})}
+    out_dir = Path(out_dir)
+    path = out_dir / REFERENCE
+    if path.is_file():
+        return path
+    images = Path(scene_dir) / "images"
+    work = out_dir / "colmap"
+    work.mkdir(parents=True, exist_ok=True)
+    database, done = work / "database.db", work / "matched"
+    t0, timings = time.time(), {}
+    if not done.is_file():
+        database.unlink(missing_ok=True)
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = conf["camera_model"]
+        if conf["camera_params"]:
+            reader.camera_params = conf["camera_params"]
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.sift.max_num_features = int(conf["max_num_features"])
+        mode = {"single": pycolmap.CameraMode.SINGLE, "per_image": pycolmap.CameraMode.PER_IMAGE}
+        pycolmap.extract_features(
+            database,
+            images,
+            camera_mode=mode[conf["camera_mode"]],
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
+        timings["features"] = time.time() - t0
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = 0
+        pycolmap.match_exhaustive(
+            database, verification_options=verification, device=pycolmap.Device.cpu
+        )
+        timings["matching"] = time.time() - t0 - timings["features"]
+        done.write_text(json.dumps(timings))
+    timings = json.loads(done.read_text())
+    t1 = time.time()
+    names = sorted(p.name for p in images.iterdir() if p.is_file())
+    opts = mapper_options(len(names), 0, num_threads=int(conf["num_threads"]))
+    models = pycolmap.incremental_mapping(database, images, work / "sparse", opts)
+    timings["mapping"] = time.time() - t1
+    if not models:
+        raise GroupmatchError(f"COLMAP registered no model of {images}: no reference")
+    sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
+    rec = max(models.values(), key=lambda m: m.num_reg_images())
+    by_name = {im.name: im for im in rec.images.values()}
+    cameras, R, t, registered = [], np.zeros((len(names), 3, 3)), np.zeros((len(names), 3)), []
+    for k, name in enumerate(names):
+        im = by_name.get(name)
+        registered.append(im is not None and im.has_pose)
+        if registered[-1]:
+            pose = im.cam_from_world()
+            R[k], t[k] = pose.rotation.matrix(), pose.translation
+            cameras.append(rec.cameras[im.camera_id])
+        else:  # a placeholder camera: the image is marked unregistered
+            cameras.append(next(iter(rec.cameras.values())))
+    index = {name: k for k, name in enumerate(names)}
+    point_ids = sorted(rec.points3D)
+    X = np.array([rec.points3D[p].xyz for p in point_ids]).reshape(-1, 3)
+    err = np.array([rec.points3D[p].error for p in point_ids])
+    row = {p: r for r, p in enumerate(point_ids)}
+    obs_image, obs_point, obs_xy = [], [], []
+    for im in rec.images.values():
+        for p2 in im.points2D:
+            if p2.has_point3D():
+                obs_image.append(index[im.name])
+                obs_point.append(row[p2.point3D_id])
+                obs_xy.append(p2.xy)
+    obs_image, obs_point = np.asarray(obs_image), np.asarray(obs_point)
+    lengths = np.bincount(obs_point, minlength=len(X))
+    C = centres(R, t)
+    ang = np.zeros(len(X))
+    order = np.argsort(obs_point, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(lengths)])
+    for L in np.unique(lengths):  # triangulation angle per track length
+        sel = np.flatnonzero(lengths == L)
+        idx = order[starts[sel][:, None] + np.arange(L)]
+        ang[sel] = triangulation_angles(X[sel], C[obs_image[idx]])
+    stats = {
+        "registered": int(sum(registered)),
+        "images": len(names),
+        "models": sizes,
+        "points": len(X),
+        "mean_track_length": float(lengths.mean()) if len(X) else 0.0,
+        "mean_reprojection": float(err.mean()) if len(X) else 0.0,
+        "median_angle": float(np.median(ang)) if len(X) else 0.0,
+        "timings": timings,
+        "seconds": time.time() - t0,
+    }
+    return write_reference(
+        path, "colmap", names, cameras, R, t, registered, X, err, ang,
+        obs_image, obs_point, np.asarray(obs_xy).reshape(-1, 2), stats,
+    )  # fmt: skip
+
+
 def write_reference(
     path, source, names, cameras, R, t, registered, X, err, ang, obs_image, obs_point, obs_xy, stats
 ) -> Path:
@@ -444,6 +587,8 @@ def reference_covisibility(ref: dict) -> np.ndarray:
 
 __all__ = [
     "REFERENCE",
+    "colmap_reference",
+    "default_colmap",
     "default_reference",
     "dlt",
     "epipolar_distance",
@@ -455,5 +600,6 @@ __all__ = [
     "reference_covisibility",
     "triangulate_tracks",
     "view_pairs",
+    "wide_baseline_subset",
     "write_reference",
 ]

@@ -18,6 +18,7 @@ from groupmatch.reference import (
     reference_covisibility,
     triangulate_tracks,
     view_pairs,
+    wide_baseline_subset,
 )
 from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, true_matches_from_gt
@@ -84,6 +85,17 @@ def test_epipolar_distance_and_view_pairs():
     # each view with its 2 nearest views under 45 degrees: neighbours on the ring
     assert view_pairs(R, 2, 45.0) == [(0, 1), (0, 2), (1, 2), (2, 3), (3, 4), (3, 5), (4, 5)]
     assert view_pairs(R, 3, 15.0) == []  # every neighbour is 20 degrees away
+
+
+def test_wide_baseline_subset_keeps_neighbours_20_to_40_degrees_apart():
+    _, R, _ = _ring(n=25, step_deg=7.5)  # 0, 7.5, ..., 180 degrees
+    pick = wide_baseline_subset(R, 20.0, 40.0, 16)
+    assert pick == [0, 3, 6, 9, 12, 15, 18, 21, 24]  # 22.5 degrees apart
+    assert wide_baseline_subset(R, 20.0, 40.0, 4, min_views=4) == [0, 3, 6, 9]
+    # 90 degrees of views: 5 at 22.5 degrees; down to 10 degrees apart the most is 7 (15 apart)
+    assert wide_baseline_subset(R[:13], 20.0, 40.0, 16) == [0, 2, 4, 6, 8, 10, 12]
+    _, R2, _ = _ring(n=3, step_deg=50.0)  # neighbours too far apart: view 0 alone
+    assert wide_baseline_subset(R2, 20.0, 40.0, 16) == [0]
 
 
 def test_transfer_stretch_of_affine_maps():

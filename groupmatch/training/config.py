@@ -31,6 +31,7 @@ default_config = {
         # share of training groups from each source: 3D synthetic scenes, homographies of photos
         "mix": {"synthetic": 1.0, "homography": 0.0},
         "homography": {},  # groupmatch.training.homography.default_homography, train/val_photos
+        "real": {},  # groupmatch.training.real.default_real: scenes of each split, label settings
     },
     "model": {
         "multiview": True,
@@ -40,6 +41,7 @@ default_config = {
         "train_confidence": True,  # CoMatcher's own confidence heads (the BCE term)
         "layers": None,  # layers whose Source/Target Cross train (None: all; e.g. [-3, -2, -1])
         "source_window": 0,  # 0: Source Cross over all points (the paper's); K: K around each mate
+        "init": None,  # a multi-view file to start from (e.g. the shipped one); None: zero gates
     },
     "optim": {
         "lr": 3.0e-4,
@@ -60,6 +62,7 @@ default_config = {
         "checkpoint_every": 50,
         "val_every": 200,
         "val_groups": 24,
+        "score_kinds": None,  # validation kinds whose mean AUC@5 picks the best file (None: all)
         "log_every": 10,
         "log": "log.jsonl",
         "device": "cpu",  # cpu | cuda | auto

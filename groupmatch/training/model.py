@@ -26,8 +26,13 @@ MODEL_KEYS = (
 
 
 def build_model(conf: dict) -> CoMatcher:
-    """CoMatcher with the pretrained DISK-LightGlue trunk and fresh (zero-gated) modules."""
-    return CoMatcher({k: conf[k] for k in MODEL_KEYS if k in conf})
+    """CoMatcher with the pretrained DISK-LightGlue trunk and fresh (zero-gated) modules, or
+    the multi-view modules of the file ``conf["init"]`` (a ``multiview_state_dict``, such as
+    the shipped one; its recorded layers and depth threshold apply)."""
+    model_conf = {k: conf[k] for k in MODEL_KEYS if k in conf}
+    if conf.get("init"):
+        model_conf["mv_weights"] = conf["init"]
+    return CoMatcher(model_conf)
 
 
 def set_trainable(

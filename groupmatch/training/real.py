@@ -40,6 +40,8 @@ from ..features import extract
 from ..io import list_feature_names, read_features
 from ..reference import (
     REFERENCE,
+    colmap_reference,
+    default_reference,
     gt_reference,
     normalized,
     point_ids_per_image,
@@ -66,6 +68,7 @@ default_real = {
     "val_scenes": [],
     "features": {"type": "disk", "max_keypoints": 2048, "resize_max": None},
     "reference": {},  # groupmatch.reference.default_reference
+    "colmap": {},  # per scene without gt/: groupmatch.reference.default_colmap
     "depth_px": 2.0,
     "match_px": 3.0,
     "unmatched_px": 5.0,
@@ -311,6 +314,30 @@ def scene_views(
     return views
 
 
+# the features the reference geometry of a scene with gt/ is triangulated from
+REFERENCE_FEATURES = {
+    "sift": {"type": "sift", "max_keypoints": 8192, "resize_max": None},
+    "disk": {"type": "disk", "max_keypoints": 2048, "resize_max": None},
+}
+
+
+def build_reference(scene: str, rconf: dict) -> Path:
+    """``reference.h5`` of a scene (``data.real`` settings ``rconf``), built when missing:
+    from the gt cameras and :data:`REFERENCE_FEATURES`, or COLMAP's reconstruction."""
+    src, out = Path(rconf["datasets"]) / scene, Path(rconf["cache"]) / scene
+    if (out / REFERENCE).is_file():
+        return out / REFERENCE
+    if not (src / "images").is_dir():
+        raise GroupmatchError(f"{src / 'images'} does not exist: check data.real.datasets")
+    out.mkdir(parents=True, exist_ok=True)
+    if not (src / "gt").is_dir():
+        return colmap_reference(src, out, (rconf.get("colmap") or {}).get(scene))
+    refconf = {**default_reference, **(rconf.get("reference") or {})}
+    for kind in refconf["features"]:
+        extract(src / "images", out / f"{kind}.h5", REFERENCE_FEATURES[kind], progress=False)
+    return gt_reference(src, out, refconf)
+
+
 def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Path:
     """Features, reference geometry and label cache of one real scene (each skipped when done).
     Returns the cache path."""
@@ -320,24 +347,10 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
     cache = out / CACHE
     if cache.is_file():
         return cache
-    if not (src / "images").is_dir():
-        raise GroupmatchError(f"{src / 'images'} does not exist: check data.real.datasets")
-    out.mkdir(parents=True, exist_ok=True)
+    ref = read_reference(build_reference(scene, rconf))
     fconf = dict(rconf["features"])
     kind = fconf["type"]
     extract(src / "images", out / f"{kind}.h5", fconf, progress=progress)
-    refconf = dict(rconf["reference"])
-    if not (out / REFERENCE).is_file():
-        if not (src / "gt").is_dir():
-            raise GroupmatchError(
-                f"{out / REFERENCE} is missing and {src} has no gt/: build its COLMAP reference "
-                "first (benchmarks/build_real_reference.py)"
-            )
-        for other in refconf.get("features", ["sift", "disk"]):
-            if other != kind:
-                extract(src / "images", out / f"{other}.h5", {"type": other, "resize_max": None})
-        gt_reference(src, out, refconf)
-    ref = read_reference(out / REFERENCE)
     have = set(list_feature_names(out / f"{kind}.h5"))
     keep = [i for i, n in enumerate(ref["names"]) if n in have and ref["registered"][i]]
     feats = [read_features(out / f"{kind}.h5", ref["names"][i]) for i in keep]
@@ -388,6 +401,11 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
     return save_atomic(data, cache)
 
 
+def scene_seed(rconf: dict, scene: str) -> int:
+    """The group-drawing seed of a scene: stable whatever the split lists hold."""
+    return int(rconf["seed"]) + zlib.crc32(scene.encode()) % 100000
+
+
 def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
     """Build (or reuse) the label caches of the real scenes of ``split`` (``data.real.
     {split}_scenes``); returns their paths."""
@@ -400,20 +418,22 @@ def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
         raise GroupmatchError(f"data.real: scenes in both splits: {', '.join(sorted(overlap))}")
     out = []
     for k, scene in enumerate(scenes):
-        seed = int(rconf["seed"]) + zlib.crc32(scene.encode()) % 100000  # stable per scene
-        out.append(build_scene(scene, conf, seed, progress))
+        out.append(build_scene(scene, conf, scene_seed(rconf, scene), progress))
         if progress:
             print(f"[real {split}] {k + 1}/{len(scenes)} {scene} done", flush=True)
     return out
 
 
 __all__ = [
+    "REFERENCE_FEATURES",
     "View",
+    "build_reference",
     "build_scene",
     "build_split",
     "default_real",
     "epipolar_far",
     "keypoint_points",
+    "scene_seed",
     "scene_views",
     "sparse_labels",
 ]

@@ -133,14 +133,16 @@ def validate(
 
 
 def validate_kinds(model, val: dict[str, list[dict]], conf: dict) -> dict[str, dict]:
-    """:func:`validate` on each kind of validation scenes; ``score`` is the mean AUC@5."""
+    """:func:`validate` on each kind of validation scenes; ``score`` is the mean AUC@5 of the
+    kinds ``train.score_kinds`` names (None: all), the one the best file is chosen on."""
     tconf = conf["train"]
     out = {
         kind: validate(model, scenes, tconf["val_groups"], conf["data"]["max_keypoints"])
         for kind, scenes in val.items()
         if scenes
     }
-    out["score"] = float(np.mean([m["auc@5"] for m in out.values()])) if out else 0.0
+    chosen = [m["auc@5"] for k, m in out.items() if k in (tconf.get("score_kinds") or out)]
+    out["score"] = float(np.mean(chosen)) if chosen else 0.0
     return out
 
 
