@@ -15,6 +15,7 @@ import threading
 import click
 
 from groupmatch.errors import GroupmatchError, Terminated
+from groupmatch.io import WRITE_ERRNOS, os_errno, write_error
 
 logger = logging.getLogger("groupmatch")
 
@@ -128,6 +129,11 @@ def friendly_errors(func):
         except GroupmatchError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(exc.exit_code)
+        except OSError as exc:  # a full disk where no writer of the library caught it
+            if os_errno(exc) not in WRITE_ERRNOS:
+                raise
+            click.echo(f"error: {write_error(exc.filename or 'a file', exc)}", err=True)
+            sys.exit(1)
         except KeyboardInterrupt as exc:
             stopped = "terminated" if isinstance(exc, Terminated) else "interrupted"
             click.echo(f"{stopped}: rerun the same command to resume", err=True)

@@ -8,7 +8,9 @@ Cameras: ``--camera-model`` with ``--camera-params`` sets one known camera share
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sqlite3
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -177,6 +179,19 @@ def verify_pair(
         matches.astype(np.uint32),
         opts,
     )
+
+
+def database_ok(path: Path, names: list[str]) -> bool:
+    """Whether ``path`` is a COLMAP database holding exactly the images ``names``; read-only
+    (pycolmap's open would write to it)."""
+    try:
+        with contextlib.closing(
+            sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
+        ) as db:
+            stored = sorted(row[0] for row in db.execute("SELECT name FROM images"))
+    except sqlite3.Error:  # not a database, or not COLMAP's
+        return False
+    return stored == sorted(names)
 
 
 def build_database(

@@ -20,7 +20,10 @@ run never leaves a half-written file in place.
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import os
+import re
 import shlex
 import shutil
 from collections.abc import Iterator
@@ -39,22 +42,83 @@ def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
     return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
 
 
+# errors of the file system rather than of the file: no space, quota, read-only, I/O, permission
+WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EACCES, errno.EFBIG}
+
+
+def os_errno(exc: OSError) -> int | None:
+    """The errno of an OSError; h5py's carry it only in their message."""
+    if exc.errno:
+        return exc.errno
+    found = re.search(r"errno = (\d+)", str(exc))
+    return int(found.group(1)) if found else None
+
+
+def write_error(path: Path | str, exc: OSError) -> GroupmatchError:
+    """The one-line error (exit 1) for an OS error while writing ``path``: the errno's text and
+    what to do."""
+    code = os_errno(exc)
+    reason = os.strerror(code) if code else str(exc).splitlines()[0]
+    return GroupmatchError(
+        f"cannot write {path}: {reason}: free some space or choose another folder, then rerun "
+        "the same command (the work finished so far is kept)",
+        exit_code=1,
+    )
+
+
 @contextlib.contextmanager
 def atomic_h5(path: Path | str) -> Iterator[h5py.File]:
-    """Open ``path`` for appending through a temporary copy; rename it into place on success."""
+    """Open ``path`` for appending through a temporary copy; rename it into place on success.
+    An OS error (a full disk) removes the copy and is a :func:`write_error`."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     if tmp.exists():
         tmp.unlink()
-    if path.exists():
-        shutil.copyfile(path, tmp)
     try:
+        if path.exists():
+            shutil.copyfile(path, tmp)
         with h5py.File(tmp, "a") as fd:
             yield fd
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if os_errno(exc) not in WRITE_ERRNOS:
+            raise
+        raise write_error(path, exc) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    os.replace(tmp, path)
+
+
+LOCK = ".lock"
+
+
+@contextlib.contextmanager
+def output_lock(out_dir: Path | str) -> Iterator[Path]:
+    """Hold ``OUT/.lock`` for a run: a second run on the same OUT gets a GroupmatchError
+    naming the holder's pid and touches nothing. The lock is the kernel's (``fcntl.flock``), so
+    a run killed with SIGKILL leaves a file that blocks no one."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / LOCK
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise GroupmatchError(
+            f"{out_dir} is in use by another groupmatch run (pid {holder}): wait for it to end, "
+            "or choose another output folder"
+        ) from None
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield path
+    finally:
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+        os.close(fd)  # releases the lock
 
 
 def atomic_write(path: Path | str, data: bytes | str) -> Path:
@@ -70,7 +134,7 @@ def atomic_write(path: Path | str, data: bytes | str) -> Path:
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise GroupmatchError(f"cannot write {path}: {exc.strerror}: choose another path") from None
+        raise write_error(path, exc) from None
     return path
 
 

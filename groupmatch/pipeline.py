@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .colmap_db import build_database, cameras_by_name, check_camera, parse_camera
+from .colmap_db import build_database, cameras_by_name, check_camera, database_ok, parse_camera
 from .config import (
     COMATCHER_WEIGHTS,
     UNTRAINED,
@@ -32,7 +32,15 @@ from .config import (
 from .errors import GroupmatchError
 from .features import extract
 from .images import first_image_size, list_images
-from .io import atomic_write, list_feature_names, read_pairs, remove_outputs, write_pairs
+from .io import (
+    LOCK,
+    atomic_write,
+    list_feature_names,
+    output_lock,
+    read_pairs,
+    remove_outputs,
+    write_pairs,
+)
 from .mapping import MAPPERS, finite_or_none, model_stats
 from .mapping import reconstruct as reconstruct_models
 from .matching import FeatureCache, match_pairs
@@ -62,8 +70,9 @@ OUTPUT_FILES = (
 )
 
 
-def prepare_output(image_dir: Path, out_dir: Path, config: Config, overwrite: bool) -> None:
-    """Check that OUT may be written, clear it for ``overwrite``, and save the configuration."""
+def check_output(image_dir: Path, out_dir: Path, overwrite: bool) -> None:
+    """Refuse an OUT that groupmatch may not write: inside the images, a file, or a folder
+    with other files than a groupmatch output's (unless ``overwrite``)."""
     image_dir, out_dir = image_dir.resolve(), out_dir.resolve()
     if out_dir == image_dir or image_dir in out_dir.parents:
         raise GroupmatchError(
@@ -72,7 +81,7 @@ def prepare_output(image_dir: Path, out_dir: Path, config: Config, overwrite: bo
     if out_dir.exists() and not out_dir.is_dir():
         raise GroupmatchError(f"output {out_dir} is a file: choose a folder")
     saved_path = out_dir / "config.yaml"
-    contents = list(out_dir.iterdir()) if out_dir.is_dir() else []
+    contents = [p for p in out_dir.iterdir() if p.name != LOCK] if out_dir.is_dir() else []
     if contents and not overwrite:
         saved = read_saved_config(saved_path) if saved_path.exists() else None
         if saved is None and not StageRecords(out_dir).exists():
@@ -80,6 +89,15 @@ def prepare_output(image_dir: Path, out_dir: Path, config: Config, overwrite: bo
                 f"output folder {out_dir} is not empty and is not a groupmatch output: "
                 "choose an empty folder (or pass --overwrite to replace groupmatch's files there)"
             )
+
+
+def prepare_output(image_dir: Path, out_dir: Path, config: Config, overwrite: bool) -> None:
+    """Check that OUT may be written, clear it for ``overwrite``, and save the configuration
+    (under the run's :func:`~groupmatch.io.output_lock`)."""
+    check_output(image_dir, out_dir, overwrite)
+    out_dir = out_dir.resolve()
+    saved_path = out_dir / "config.yaml"
+    if out_dir.is_dir() and not overwrite:
         open_records(out_dir)  # before config.yaml is replaced: an older OUT's records from it
     if overwrite:
         remove_outputs(out_dir, OUTPUT_FILES)
@@ -407,6 +425,14 @@ def reconstruct(
     if config.pairs.mode == "file":  # checked now, not after the features
         read_pairs_file(config.pairs.file, set(names))
     check_weights(config)
+    check_output(image_dir, out_dir, overwrite)
+    with output_lock(out_dir):
+        return _locked_reconstruct(
+            image_dir, out_dir, config, names, known_camera, overwrite, progress
+        )
+
+
+def _locked_reconstruct(image_dir, out_dir, config, names, known_camera, overwrite, progress):
     prepare_output(image_dir, out_dir, config, overwrite)
     with log_to_file(out_dir / "log.txt"), native_log_to_file(out_dir / "log.txt"):
         logger.debug("reconstruct %s -> %s: %s", image_dir, out_dir, config.to_dict())
@@ -534,6 +560,12 @@ def _run_stages(
 
     database_path = out_dir / "database.db"
     with stage("verification"):
+        if database_path.exists() and not database_ok(database_path, names):
+            logger.warning(
+                "%s cannot be read (damaged?): rebuilt from matches.h5 and features.h5",
+                database_path,
+            )
+            database_path.unlink()
         if not database_path.exists():
             stats = build_database(
                 image_dir,
@@ -604,6 +636,11 @@ def extract_into(
     if out_dir.exists() and not out_dir.is_dir():
         raise GroupmatchError(f"output {out_dir} is a file: choose a folder")
     names = list_images(image_dir)
+    with output_lock(out_dir):
+        return _locked_extract(image_dir, out_dir, config, names, overwrite, progress)
+
+
+def _locked_extract(image_dir, out_dir, config, names, overwrite, progress):
     records = open_records(out_dir)
     settings = stage_settings(config.to_dict())["features"]
     records.claim("features", settings, overwrite)
@@ -631,6 +668,15 @@ def overlap_into(
     An estimate made with other settings (and the files of the stages after it) is replaced only
     with ``overwrite``. Returns the pairs to match."""
     out_dir = Path(out_dir)
+    if not (out_dir / "features.h5").is_file():
+        raise GroupmatchError(
+            f"{out_dir / 'features.h5'} does not exist: run 'groupmatch extract IMAGES {out_dir}'"
+        )
+    with output_lock(out_dir):
+        return _locked_overlap(out_dir, pairs, overwrite)
+
+
+def _locked_overlap(out_dir: Path, pairs: dict | None, overwrite: bool) -> list[tuple[str, str]]:
     records = open_records(out_dir)
     recorded = records.settings("overlap") or {}
     base = {"pairs": recorded.get("pairs", {}), "seed": recorded.get("seed", Config.seed)}

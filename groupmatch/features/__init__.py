@@ -115,23 +115,25 @@ def extract(
             setup=partial(make_extractor, conf, device),
         )
         bar = tqdm(total=len(todo), desc="features", unit="img", disable=not progress)
-        for start in range(0, len(todo), CHUNK):
-            stopped = None
-            with atomic_h5(features_path) as fd:
-                for name in todo[start : start + CHUNK]:
-                    try:
-                        status, value = next(results)
-                    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM: keep the images done
-                        stopped = exc
-                        break
-                    if status == "ok":
-                        write_features(fd, name, value)
-                    else:
-                        skipped.append((name, value))
-                    bar.update()
-            if stopped is not None:
-                raise stopped
-        bar.close()
+        try:  # the bar ends its line whatever stops the loop (an error comes on its own line)
+            for start in range(0, len(todo), CHUNK):
+                stopped = None
+                with atomic_h5(features_path) as fd:
+                    for name in todo[start : start + CHUNK]:
+                        try:
+                            status, value = next(results)
+                        except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM: keep the images done
+                            stopped = exc
+                            break
+                        if status == "ok":
+                            write_features(fd, name, value)
+                        else:
+                            skipped.append((name, value))
+                        bar.update()
+                if stopped is not None:
+                    raise stopped
+        finally:
+            bar.close()
     if skipped:
         logger.warning(
             "skipped %s: %s",
