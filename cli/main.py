@@ -12,6 +12,7 @@ from pathlib import Path
 import click
 
 from groupmatch.errors import GroupmatchError
+from groupmatch.features import describe_changes
 from groupmatch.text import of_total, plural
 
 from .common import (
@@ -227,6 +228,11 @@ def reconstruct(
         f"track length {summary['mean_track_length']:.2f}, "
         f"{plural(summary['pairs'], 'pair')} ({matched_by(summary)}), "
         f"{plural(summary['num_models'], 'model')} in {out / 'sparse'}"
+        + (
+            f"; {describe_changes(summary['changes'])} since the last run"
+            if summary.get("changes")
+            else ""
+        )
     )
 
 

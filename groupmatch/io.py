@@ -287,6 +287,17 @@ def list_pairs_in_matches(path: Path | str) -> set[str]:
         return set(_walk_groups(fd, ("matches0",)))
 
 
+def prune_matches(path: Path | str, names: set[str] | list[str]) -> int:
+    """Delete from ``matches.h5`` every pair with one of ``names``; returns how many."""
+    keys = {n.replace("/", "-") for n in names}
+    gone = [k for k in list_pairs_in_matches(path) if set(k.split("/")) & keys]
+    if gone:
+        with atomic_h5(path) as fd:
+            for key in gone:
+                del fd[key]
+    return len(gone)
+
+
 def read_pairs(path: Path | str) -> list[tuple[str, str]]:
     """hloc's pairs file: one ``name0 name1`` a line (names with spaces in shell quotes)."""
     pairs = []

@@ -129,13 +129,19 @@ def match_pairs(
     # Chunks are cut from the whole pair list, not from what is left to do, so a resumed run
     # batches every pair with the same neighbours as an uninterrupted one (padding changes the
     # rounding of LightGlue's scores), and a chunk is committed whole or not at all.
+    # Only a chunk's missing pairs are matched: a resumed run misses whole chunks (each is
+    # committed at once), a rerun after photos changed only the pairs of the changed ones.
     done = list_pairs_in_matches(matches_path)
     chunks = [pairs[i : i + CHUNK] for i in range(0, len(pairs), CHUNK)]
-    todo = [
-        [c[b : b + batch_size] for b in range(0, len(c), batch_size)]
+    missing = [
+        [
+            (a, b)
+            for a, b in c
+            if names_to_pair(a, b) not in done and names_to_pair(b, a) not in done
+        ]
         for c in chunks
-        if not all(names_to_pair(a, b) in done or names_to_pair(b, a) in done for a, b in c)
     ]
+    todo = [[c[b : b + batch_size] for b in range(0, len(c), batch_size)] for c in missing if c]
     cache = FeatureCache(Path(features_path))
 
     def batches():

@@ -30,7 +30,7 @@ from .config import (
     save_config,
 )
 from .errors import GroupmatchError
-from .features import extract
+from .features import describe_changes, extract, sync_features
 from .images import first_image_size, list_images
 from .io import (
     LOCK,
@@ -239,9 +239,14 @@ def _write_summary(out_dir: Path, summary: dict) -> dict:
 
 
 def stage_overlap(
-    features_path: Path, out_dir: Path, config: Config, executor=None
+    features_path: Path,
+    out_dir: Path,
+    config: Config,
+    executor=None,
+    names: list[str] | None = None,
 ) -> list[tuple[str, str]]:
-    """overlap.npy, images.txt and pairs.txt; returns the pairs to match."""
+    """overlap.npy, images.txt and pairs.txt of ``names`` (default: every image with features);
+    returns the pairs to match."""
     from .retrieval import exhaustive_pairs
     from .retrieval import run as run_retrieval
 
@@ -252,6 +257,7 @@ def stage_overlap(
         executor=executor,
         overlap_path=config.pairs.overlap,
         names_path=config.pairs.overlap_names,
+        names=names,
     )
     names = paths["images"].read_text(encoding="utf-8").splitlines()
     if config.pairs.mode == "exhaustive":
@@ -437,17 +443,44 @@ def _locked_reconstruct(image_dir, out_dir, config, names, known_camera, overwri
     with log_to_file(out_dir / "log.txt"), native_log_to_file(out_dir / "log.txt"):
         logger.debug("reconstruct %s -> %s: %s", image_dir, out_dir, config.to_dict())
         records = StageRecords(out_dir)
+        changes = photo_changes(image_dir, out_dir, names, records)
+        if changes:
+            logger.info("%s since the last run", describe_changes(changes))
+            changed = set(changes["removed"]) | set(changes["replaced"])
+            records.images_changed(changed, keep_pairs=config.matcher.type != "comatcher")
         records.plan(stage_settings(config.to_dict(), names))  # what changed is redone
         summary_path = out_dir / "summary.json"
         if summary_path.exists() and (out_dir / "sparse").is_dir():
-            return json.loads(summary_path.read_text())
+            done = json.loads(summary_path.read_text())
+            done.pop("changes", None)  # that run's news, not this one's
+            return done
         from .executor import make_executor
 
         e = config.executor
         with make_executor(e.type, e.address, e.num_cpus) as executor:
-            return _run_stages(
+            summary = _run_stages(
                 image_dir, out_dir, config, names, known_camera, progress, executor, records
             )
+        if changes:
+            summary["changes"] = changes
+            _write_summary(out_dir, summary)
+        return summary
+
+
+def photo_changes(
+    image_dir: Path, out_dir: Path, names: list[str], records: StageRecords
+) -> dict[str, list[str]] | None:
+    """The photos removed, replaced or added since the last run that got past the features
+    (``features.sync_features``, which drops the stale features), or None: a first run, or
+    one that goes on where it stopped, changes nothing."""
+    features = out_dir / "features.h5"
+    if not features.is_file():
+        return None
+    changes = sync_features(image_dir, features, names)
+    before = (records.settings("overlap") or {}).get("images")
+    if before is None or before == names_digest(names):
+        changes["added"] = []  # still the last run's images (or an unfinished first run)
+    return changes if any(changes.values()) else None
 
 
 def _run_stages(
@@ -490,7 +523,7 @@ def _run_stages(
     _sync_image_list(out_dir, image_dir, names)
 
     with stage("overlap"):
-        pairs = stage_overlap(features_path, out_dir, config, executor)
+        pairs = stage_overlap(features_path, out_dir, config, executor, names)
     matches_path = out_dir / "matches.h5"
     cache = FeatureCache(features_path)
 

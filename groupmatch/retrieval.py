@@ -456,8 +456,10 @@ def run(
     executor=None,
     overlap_path: Path | None = None,
     names_path: Path | None = None,
+    names: list[str] | None = None,
 ) -> dict[str, Path]:
-    """Estimate the overlap of all images in ``features_path`` and write it to ``out_dir``.
+    """Estimate the overlap of the images ``names`` (default: all in ``features_path``) and
+    write it to ``out_dir``.
 
     Writes ``overlap.npy`` (N, N) float32, ``images.txt`` (its row order), ``pairs.txt`` (the
     pairs to match, hloc format: :func:`pairs_to_match`) and ``overlap.json`` (what they were
@@ -475,7 +477,8 @@ def run(
         "pairs": out_dir / "pairs.txt",
         "stamp": out_dir / "overlap.json",
     }
-    names = list_feature_names(features_path)
+    stored = list_feature_names(features_path)
+    names = stored if names is None else [n for n in names if n in set(stored)]
     if not names:
         raise ValueError(f"no features in {features_path}")
     given = None

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from .config import comatcher_weights, diff_configs
 from .errors import GroupmatchError
-from .io import atomic_write, remove_outputs
+from .io import atomic_write, prune_matches, remove_outputs
 
 logger = logging.getLogger("groupmatch")
 
@@ -195,6 +195,19 @@ class StageRecords:
         for stage in stages:
             self.records.pop(stage, None)
         self.save()
+
+    def images_changed(self, changed: set[str], keep_pairs: bool) -> None:
+        """After photos were added, removed or replaced (``changed``: the removed and replaced
+        ones) every stage after the features is redone; with ``keep_pairs`` (a pairwise
+        matcher: a pair's matches depend on its two images alone) ``matches.h5`` keeps the
+        pairs of unchanged images, so that only the others are matched again."""
+        later = [s for s in STAGES if s != "features"]
+        matches = self.out_dir / "matches.h5"
+        if not (keep_pairs and matches.exists() and "matching" in self.records):
+            self.remove(later)
+            return
+        prune_matches(matches, changed)
+        self.remove([s for s in later if s not in ("connecting", "matching")])
 
     def plan(self, settings: dict[str, dict | None]) -> list[str]:
         """Before a run: find the first stage of this run whose files cannot be kept, remove

@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -132,3 +133,86 @@ def test_a_damaged_database_is_rebuilt(six_images, tmp_path):
     assert _registered(out) == before["registered"] == 6
     names = sorted(p.name for p in six_images.iterdir())
     assert groupmatch.colmap_db.database_ok(out / "database.db", names)
+
+
+def _run(images, out, settings, monkeypatch=None):
+    """reconstruct through the API; returns the summary and the pairs a pairwise matcher
+    matched in this run."""
+    import groupmatch.matching as matching
+
+    matched = []
+    batch = matching._match_batch
+
+    def counting(matcher, pairs):
+        matched.extend(pairs)
+        return batch(matcher, pairs)
+
+    if monkeypatch is not None:
+        monkeypatch.setattr(matching, "_match_batch", counting)
+    config = groupmatch.load_config(None, settings)
+    summary = groupmatch.reconstruct(images, out, config, progress=False)
+    if monkeypatch is not None:
+        monkeypatch.setattr(matching, "_match_batch", batch)
+    return summary, len(matched)
+
+
+NN = {"features": {"type": "sift", "max_keypoints": 1024}, "matcher": {"type": "nn"}}
+
+
+def test_photos_removed_replaced_added_between_runs(six_images, tmp_path, monkeypatch):
+    import cv2
+
+    photos = tmp_path / "photos"
+    shutil.copytree(six_images, photos)
+    out = tmp_path / "out"
+    first, _ = _run(photos, out, NN)
+    assert first["registered"] == 6 and "changes" not in first
+
+    def fresh(tag):
+        return _run(photos, tmp_path / f"fresh_{tag}", NN)[0]
+
+    # removed: its pairs and nothing else go; no pair is matched again
+    (photos / "002.png").unlink()
+    summary, matched = _run(photos, out, NN, monkeypatch)
+    assert summary["changes"] == {"removed": ["002.png"], "replaced": [], "added": []}
+    assert matched == 0 and summary["pairs"] == 10
+    assert "002.png" not in groupmatch.io.list_feature_names(out / "features.h5")
+    same = fresh("removed")
+    assert summary["registered"] == same["registered"] == 5
+    assert abs(summary["num_points3D"] - same["num_points3D"]) <= 0.01 * same["num_points3D"]
+    # replaced (same name, other content): its features and its 4 pairs are redone
+    blurred = cv2.GaussianBlur(cv2.imread(str(photos / "004.png")), (0, 0), 1.5)
+    cv2.imwrite(str(photos / "004.png"), blurred)
+    summary, matched = _run(photos, out, NN, monkeypatch)
+    assert summary["changes"] == {"removed": [], "replaced": ["004.png"], "added": []}
+    assert matched == 4
+    same = fresh("replaced")
+    assert summary["registered"] == same["registered"]
+    assert abs(summary["num_points3D"] - same["num_points3D"]) <= 0.01 * same["num_points3D"]
+    # added back: its 5 pairs only
+    shutil.copy(six_images / "002.png", photos / "002.png")
+    summary, matched = _run(photos, out, NN, monkeypatch)
+    assert summary["changes"] == {"removed": [], "replaced": [], "added": ["002.png"]}
+    assert matched == 5 and summary["pairs"] == 15
+    same = fresh("added")
+    assert summary["registered"] == same["registered"] == 6
+    assert abs(summary["num_points3D"] - same["num_points3D"]) <= 0.01 * same["num_points3D"]
+    # touched, not changed: nothing is redone, and the line says nothing changed
+    os.utime(photos / "001.png")
+    result = cli("reconstruct", photos, out, *FAST)
+    assert result.exit_code == 0 and "since the last run" not in result.output
+
+
+def test_a_removed_photo_in_a_groupwise_run(six_images, tmp_path):
+    settings = {"features": {"type": "disk", "max_keypoints": 256}}  # CoMatcher, the default
+    photos = tmp_path / "photos"
+    shutil.copytree(six_images, photos)
+    _run(photos, tmp_path / "out", settings)
+    (photos / "003.png").unlink()
+    result = cli("reconstruct", photos, tmp_path / "out", "--max-keypoints", 256)
+    assert result.exit_code == 0, result.output
+    assert result.output.strip().endswith("1 image removed since the last run")
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    same, _ = _run(photos, tmp_path / "fresh", settings)
+    assert summary["registered"] == same["registered"] == 5
+    assert abs(summary["num_points3D"] - same["num_points3D"]) <= 0.01 * same["num_points3D"]

@@ -7,10 +7,13 @@ and unreadable images are skipped with a warning.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import logging
 from functools import partial
 from pathlib import Path
 
+import h5py
 import numpy as np
 from tqdm import tqdm
 
@@ -66,12 +69,68 @@ def _extract_file(extractor, item: tuple[str, bytes | str, int | None]):
     return "ok", extract_image(extractor, image, resize)
 
 
-def _read_items(image_dir: Path, names: list[str], resize: int | None):
+def image_stamp(path: Path, data: bytes | None = None) -> dict:
+    """What ``features.h5`` records of the file an image's features come from (attributes of
+    its group): size, mtime and the SHA-1 of its bytes."""
+    st = path.stat()
+    digest = hashlib.sha1(path.read_bytes() if data is None else data).hexdigest()
+    return {"source_size": st.st_size, "source_mtime_ns": st.st_mtime_ns, "source_sha1": digest}
+
+
+def sync_features(image_dir: Path, features_path: Path, names: list[str]) -> dict[str, list[str]]:
+    """Bring ``features.h5`` in line with the photo folder before a run: the features of images
+    no longer in ``image_dir`` (``removed``) and of those whose file changed since (``replaced``:
+    another size or mtime, and other bytes) are deleted; ``added`` are the ``names`` it lacks.
+    A file touched but unchanged only gets its new mtime recorded, and features from before the
+    records existed get them."""
+    image_dir, features_path = Path(image_dir), Path(features_path)
+    changes: dict[str, list[str]] = {"removed": [], "replaced": [], "added": []}
+    stored = list_feature_names(features_path) if features_path.is_file() else []
+    with h5py.File(features_path, "r") if stored else contextlib.nullcontext() as fd:
+        recorded = {n: dict(fd[n].attrs) for n in stored}
+    restamp = {}
+    for name in stored:
+        path, old = image_dir / name, recorded[name]
+        if not path.is_file():
+            changes["removed"].append(name)
+            continue
+        st = path.stat()
+        if (st.st_size, st.st_mtime_ns) == (old.get("source_size"), old.get("source_mtime_ns")):
+            continue
+        stamp = image_stamp(path)
+        if "source_sha1" in old and stamp["source_sha1"] != old["source_sha1"]:
+            changes["replaced"].append(name)
+        else:
+            restamp[name] = stamp
+    have = set(stored)
+    changes["added"] = [n for n in names if n not in have]
+    if changes["removed"] or changes["replaced"] or restamp:
+        with atomic_h5(features_path) as fd:
+            for name in changes["removed"] + changes["replaced"]:
+                del fd[name]
+            for name, stamp in restamp.items():
+                fd[name].attrs.update(stamp)
+    return changes
+
+
+def describe_changes(changes: dict[str, list[str]]) -> str:
+    """``1 image removed, 2 replaced, 1 added``: the counts of :func:`sync_features`."""
+    parts = [(len(changes.get(k, [])), k) for k in ("removed", "replaced", "added")]
+    parts = [(n, k) for n, k in parts if n]
+    if not parts:
+        return ""
+    (n0, k0), rest = parts[0], parts[1:]
+    return ", ".join([f"{plural(n0, 'image')} {k0}"] + [f"{n} {k}" for n, k in rest])
+
+
+def _read_items(image_dir: Path, names: list[str], resize: int | None, stamps: dict):
     for name in names:
         path = image_dir / name
         try:
-            yield str(path), read_image_bytes(path), resize
-        except GroupmatchError as exc:
+            data = read_image_bytes(path)
+            stamps[name] = image_stamp(path, data)
+            yield str(path), data, resize
+        except (GroupmatchError, OSError) as exc:
             yield str(path), str(exc), resize
 
 
@@ -97,6 +156,7 @@ def extract(
         (n, f"{image_dir / n} is identical to {first}: skipped") for n, first in duplicates.items()
     ]
     names = [n for n in names if n not in duplicates]
+    sync_features(image_dir, features_path, names)
     done = set(list_feature_names(features_path))
     todo = [n for n in names if n not in done]
     if todo and len(todo) < len(names):
@@ -109,9 +169,10 @@ def extract(
         )
     if todo:
         executor = executor or LocalExecutor()
+        stamps: dict[str, dict] = {}
         results = executor.map(
             _extract_file,
-            _read_items(image_dir, todo, conf.get("resize_max")),
+            _read_items(image_dir, todo, conf.get("resize_max"), stamps),
             setup=partial(make_extractor, conf, device),
         )
         bar = tqdm(total=len(todo), desc="features", unit="img", disable=not progress)
@@ -127,6 +188,7 @@ def extract(
                             break
                         if status == "ok":
                             write_features(fd, name, value)
+                            fd[name].attrs.update(stamps[name])
                         else:
                             skipped.append((name, value))
                         bar.update()
