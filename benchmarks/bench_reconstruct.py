@@ -14,7 +14,7 @@ default ``group``). All runs use the same known camera and seed. ``--weights FIL
 CoMatcher runs a multi-view file (``reconstruct --weights``); ``--suffix`` names their folders
 apart (``disk_comatcher_SUFFIX``), e.g. ``--methods disk+comatcher --reuse-features --weights
 out/training/v2/run_late/comatcher_mv_best.pt --suffix v2``; ``--weights untrained`` gives zero
-gates, ``--no-correlation`` the blocks without the multi-view correlation. ``kangaroo-wide`` and
+gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation on or off. ``kangaroo-wide`` and
 ``milk-wide`` are wide-baseline subsets of the real validation sets (tuning data).
 """
 
@@ -168,7 +168,7 @@ def run_groupmatch(
     max_keypoints: int | None,
     features_from: Path | None,
     weights: Path | None = None,
-    correlation: bool = True,
+    correlation: bool | None = None,
 ) -> dict:
     features, matcher = method.split("+")
     matcher, _, score_norm = matcher.partition("@")
@@ -180,7 +180,7 @@ def run_groupmatch(
             "matcher": {
                 "type": matcher,
                 "weights": str(weights) if weights else None,
-                "correlation": correlation,
+                **({} if correlation is None else {"correlation": correlation}),
             },
             "camera": {"model": model, "params": params},
             "grouping": {"score_norm": score_norm or "group"},
@@ -225,7 +225,10 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, help="multi-view file for the CoMatcher methods")
     parser.add_argument("--suffix", help="appended to the CoMatcher methods' folder names")
     parser.add_argument(
-        "--no-correlation", action="store_true", help="CoMatcher's blocks without the correlation"
+        "--correlation",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="CoMatcher's multi-view correlation on or off (default: the pipeline's)",
     )
     args = parser.parse_args()
 
@@ -261,7 +264,7 @@ def main() -> None:
                     args.max_keypoints,
                     features_of.get(kind),
                     args.weights if comatcher else None,
-                    not args.no_correlation,
+                    args.correlation,
                 )
                 features_of.setdefault(kind, out / "features.h5")
             wall = time.perf_counter() - start

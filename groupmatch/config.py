@@ -61,8 +61,10 @@ class MatcherConfig:
     weights: str | None = None
     batch_size: int = 8
     # CoMatcher: the multi-view correlation (a source point's attention to the target where it is
-    # unsure, steered by its track mates); False runs the blocks alone
-    correlation: bool = True
+    # unsure, steered by its track mates). Off by default since 2026-12-18: the shipped blocks
+    # alone were the one setting not behind pairwise LightGlue in SfM on the real validation
+    # scenes (kangaroo +0.21, milk +0.00 AUC@5; with it -0.85, -0.59; docs/MODEL_CARD.md)
+    correlation: bool = False
 
 
 @dataclass

@@ -854,6 +854,11 @@ def test_the_pipeline_default_loads_the_shipped_file_and_untrained_zeroes_the_ga
     assert not torch.equal(own.token[0].weight, lg.token[0].weight)
     # its adaptive-depth threshold, chosen on the quadruplets' tuning split (docs/MODEL_CARD.md)
     assert trained.conf["depth_confidence"] == 0.98
+    # the blocks without the multi-view correlation, the setting not behind LightGlue on the
+    # real validation scenes; matcher.correlation turns it back on
+    assert trained.conf["correlation"] is False
+    on = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"correlation": True}}))
+    assert on.conf["correlation"] is True
     path = str(shipped_weight_path("comatcher_disk.pt"))
     given = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"weights": path}}))
     state = trained.multiview_state_dict(compact=True)  # layers without blocks: random, unused
@@ -862,7 +867,7 @@ def test_the_pipeline_default_loads_the_shipped_file_and_untrained_zeroes_the_ga
         load_config(None, {"device": "cpu", "matcher": {"weights": UNTRAINED}})
     )
     blocks = [*untrained.source_cross, *untrained.target_cross]
-    assert all(not b.gate.any() for b in blocks) and untrained.conf["correlation"]
+    assert all(not b.gate.any() for b in blocks) and not untrained.conf["correlation"]
     assert untrained.conf["depth_confidence"] == 0.95
     own, lg = untrained.token_confidence[1], untrained.lightglue.token_confidence[1]
     assert torch.equal(own.token[0].weight, lg.token[0].weight)  # LightGlue's heads
