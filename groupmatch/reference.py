@@ -47,8 +47,9 @@ default_reference = {
     "pairs_per_image": 10,  # nearest views by optical-axis angle
     "max_pair_angle": 60.0,  # degrees between optical axes
     "ratio": {"sift": 0.9, "disk": 1.0},  # mutual NN ratio test per feature kind
-    # stricter than 2 px and 1.5 px: on synthetic scenes with depth 1.6% more of the labels
-    # that these points give disagree with the depth maps' at those (docs/models.md)
+    # stricter than 2 px and 1.5 px: on a synthetic scene with depth (seed 11) 2.5% of the
+    # labels these points give disagree with the depth maps' at those, 1.6% at these
+    # (docs/models.md)
     "epipolar_px": 1.0,  # symmetric epipolar distance to the ground truth
     "max_reprojection": 1.0,  # px, every observation of a kept point
     "min_views": 3,
