@@ -34,7 +34,7 @@ import numpy as np
 import pycolmap
 
 from .errors import GroupmatchError
-from .io import atomic_h5, read_features
+from .io import atomic_h5, list_feature_names, read_features
 from .retrieval import mutual_nn
 from .tracks import build_tracks
 
@@ -316,8 +316,6 @@ def triangulate_tracks(
 
 def scene_names(features_path: Path) -> list[str]:
     """The images of a scene's feature file, sorted."""
-    from .io import list_feature_names
-
     return sorted(list_feature_names(features_path))
 
 
