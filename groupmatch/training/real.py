@@ -93,6 +93,7 @@ class View:
         self.camera, self.R, self.t = camera, np.asarray(R), np.asarray(t)
         self.point, self.observes, self.bounds = point, observes, bounds
         self.size = (int(camera.width), int(camera.height))
+        self.extent = _normalized_extent(camera)
         self.lifted = np.full((len(self.kpts), 3), np.nan)
         has = np.flatnonzero(point >= 0)
         if len(has):
@@ -140,7 +141,7 @@ def _project_guarded(view: View, X: np.ndarray) -> np.ndarray:
     uv = np.full((len(X), 2), np.nan)
     front = Xc[:, 2] > 1e-9
     xn = Xc[front, :2] / Xc[front, 2:]
-    lim = _normalized_extent(view.camera)
+    lim = view.extent
     ok = np.zeros(len(X), bool)
     ok[np.flatnonzero(front)[(np.abs(xn) <= lim).all(1)]] = True
     if ok.any():
@@ -270,31 +271,8 @@ def sparse_labels(
     return matches, np.flatnonzero(un_a), np.flatnonzero(un_b)
 
 
-def near_depth_edge(uv: np.ndarray, z: np.ndarray, radius: float, tol: float) -> np.ndarray:
-    """(P,) bool: a projected point (uv (P, 2), depth z (P,)) has a neighbour within
-    ``radius`` px whose depth differs by more than ``tol`` (relative): near an occlusion edge,
-    where a keypoint beside it may lie on the other surface."""
-    out = np.zeros(len(uv), bool)
-    ok = np.flatnonzero(np.isfinite(uv).all(1))
-    if len(ok) < 2:
-        return out
-    tree = cKDTree(uv[ok])
-    for a, nbrs in enumerate(tree.query_ball_point(uv[ok], radius)):
-        zn = z[ok][nbrs]
-        out[ok[a]] = bool((np.abs(zn / z[ok[a]] - 1) > tol).any())
-    return out
-
-
-def scene_views(
-    ref: dict,
-    kpts: list[np.ndarray],
-    depth_px: float,
-    margin: float,
-    edge_px: float = 0.0,
-    edge_tol: float = 0.05,
-) -> list[View]:
-    """Views of the reference's images with the keypoints ``kpts`` (one array per image);
-    with ``edge_px`` > 0, points near a depth edge (:func:`near_depth_edge`) give no depth."""
+def scene_views(ref: dict, kpts: list[np.ndarray], depth_px: float, margin: float) -> list[View]:
+    """Views of the reference's images with the keypoints ``kpts`` (one array per image)."""
     X = ref["points3D"]
     ids = point_ids_per_image(ref)
     views = []
@@ -303,8 +281,7 @@ def scene_views(
         uv, z = project(camera, R, t, X[ids[i]])
         observes = np.zeros(len(X), bool)
         observes[ids[i]] = True
-        usable = ~near_depth_edge(uv, z, edge_px, edge_tol) if edge_px > 0 else slice(None)
-        point = keypoint_points(np.asarray(k, np.float64), uv[usable], ids[i][usable], depth_px)
+        point = keypoint_points(np.asarray(k, np.float64), uv, ids[i], depth_px)
         if len(z):
             lo, hi = np.percentile(z[z > 0], [1, 99])
             bounds = (lo / margin, hi * margin)
