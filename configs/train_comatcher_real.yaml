@@ -44,6 +44,7 @@ data:
     features: {type: disk, max_keypoints: 2048, resize_max: null}  # the pipeline's DISK
     no_epipolar_scenes: [ethiopian-head]   # a turntable: the background moves with the object
     groups_per_target: 2
+    max_groups: 120                # per scene: balances 29- and 184-photo scenes
     colmap:                        # reference reconstructions of the sets without gt/
       south-building: {camera_mode: single, camera_model: SIMPLE_RADIAL,
                        camera_params: "852.817,512,384,-0.020211"}   # its SOURCE.md's prior

@@ -436,7 +436,7 @@ def colmap_reference(scene_dir: Path, out_dir: Path, conf: dict | None = None) -
     """``out_dir/reference.h5`` of a scene without ground truth: COLMAP's SIFT pipeline at the
     stored resolution (extraction, exhaustive matching and verification, incremental mapping;
     pycolmap on the CPU), its largest model converted. The work is kept in ``out_dir/colmap``
-    (database, models), each step skipped when done."""
+    (database, models), each step skipped when done and resumed when interrupted."""
     from .mapping import mapper_options
 
     conf = {**default_colmap, **(conf or {})}
@@ -450,7 +450,8 @@ def colmap_reference(scene_dir: Path, out_dir: Path, conf: dict | None = None) -
     database, done = work / "database.db", work / "matched"
     t0, timings = time.time(), {}
     if not done.is_file():
-        database.unlink(missing_ok=True)
+        # no fresh start: COLMAP skips the images and pairs its database already holds, so a
+        # killed run resumes where it stopped
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = conf["camera_model"]
         if conf["camera_params"]:

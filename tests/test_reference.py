@@ -220,3 +220,46 @@ def test_real_source_builds_groups_in_the_record_layout(labelled_scene, tmp_path
     assert metrics["precision"] == 100.0 and metrics["auc@5"] > 50
     with pytest.raises(Exception, match="val_scenes is empty"):
         build_split(conf, "val", progress=False)
+
+
+def test_cap_groups_keeps_small_lists_and_draws_large_ones_in_order():
+    from groupmatch.training.real import cap_groups
+
+    groups = [(t, [t + 1, t + 2]) for t in range(10)]
+    rng = np.random.default_rng(0)
+    assert cap_groups(groups, None, rng) is groups and cap_groups(groups, 10, rng) is groups
+    kept = cap_groups(groups, 4, rng)
+    assert len(kept) == 4 and len(set(g[0] for g in kept)) == 4
+    assert [g[0] for g in kept] == sorted(g[0] for g in kept)
+
+
+def test_inference_tracks_match_each_source_pair_once(monkeypatch):
+    """Groups sharing source pairs reuse their matches: same tracks, fewer matcher calls."""
+    import groupmatch.matching as matching
+    from groupmatch.training.records import inference_tracks
+
+    calls = []
+
+    class Counting:
+        def __init__(self, conf, device):
+            pass
+
+        def __call__(self, batch):
+            calls.extend((int(a["id"]), int(b["id"])) for a, b in batch)
+            return [(np.arange(len(a["keypoints"])), np.ones(len(a["keypoints"]), np.float32))
+                    for a, b in batch]  # fmt: skip
+
+    monkeypatch.setattr(matching, "LightGlueMatcher", Counting)
+    rng = np.random.default_rng(1)
+    kp = rng.uniform(0, 200, (60, 2))
+    feats = [{"id": k, "keypoints": kp + k, "image_size": np.array([256, 256])} for k in range(4)]
+    cams = [pycolmap.Camera(model="SIMPLE_PINHOLE", width=256, height=256,
+                            params=[300, 128, 128]) for _ in feats]  # fmt: skip
+    tracks = inference_tracks(feats, cams)
+    first = tracks([0, 1, 2])
+    assert sorted(calls) == [(0, 1), (0, 2), (1, 2)]
+    again = tracks([1, 2, 3])
+    assert sorted(calls[3:]) == [(1, 3), (2, 3)]  # (1, 2) not matched again
+    assert all((x >= 0).sum() > 30 for x in first)  # pure translations: verified, tracked
+    fresh = inference_tracks(feats, cams)([1, 2, 3])
+    assert all(np.array_equal(a, b) for a, b in zip(again, fresh, strict=True))

@@ -77,6 +77,9 @@ default_real = {
     "max_stretch": 2.0,
     "no_epipolar_scenes": [],  # only the point rule labels unmatched (a moving background)
     "groups_per_target": 1,
+    # At most this many groups per scene, drawn evenly: a 184-photo scene does not outweigh a
+    # 29-photo one, and its labels (LightGlue on every source pair) stay within an hour on a CPU.
+    "max_groups": None,
     "seed": 7000,
 }
 
@@ -359,6 +362,7 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
         tuple(conf["overlap"]),
         rconf["groups_per_target"],
     )
+    groups = cap_groups(groups, rconf["max_groups"], rng)
     source_tracks = inference_tracks(feats, sub["cameras"])
     out_groups = []
     for k, (t, s) in enumerate(groups):
@@ -376,6 +380,15 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
         "groups": out_groups,
     }
     return save_atomic(data, cache)
+
+
+def cap_groups(groups: list, max_groups: int | None, rng: np.random.Generator) -> list:
+    """``groups`` unchanged when within ``max_groups`` (or no cap), else that many drawn without
+    replacement, in their original order."""
+    if max_groups is None or len(groups) <= max_groups:
+        return groups
+    keep = np.sort(rng.choice(len(groups), int(max_groups), replace=False))
+    return [groups[k] for k in keep]
 
 
 def scene_seed(rconf: dict, scene: str) -> int:
@@ -407,6 +420,7 @@ __all__ = [
     "build_reference",
     "build_scene",
     "build_split",
+    "cap_groups",
     "default_real",
     "epipolar_far",
     "keypoint_points",

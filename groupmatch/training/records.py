@@ -155,10 +155,20 @@ def inference_tracks(
     from ..matching import LightGlueMatcher
 
     matcher = LightGlueMatcher({}, device="cpu")
+    # Groups share source pairs (a target's groups, neighbouring targets): each pair is matched
+    # once. Sources come sorted, so a pair always comes in the same order and the cache is exact.
+    matched: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def cached(pairs: list[tuple[dict, dict]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        keys = [(id(a), id(b)) for a, b in pairs]
+        todo = [k for k, key in enumerate(keys) if key not in matched]
+        for k, result in zip(todo, matcher([pairs[k] for k in todo]) if todo else [], strict=True):
+            matched[keys[k]] = result
+        return [matched[key] for key in keys]
 
     def source_tracks(sources: list[int]) -> list[np.ndarray]:
         members = [feats[s] for s in sources]
-        return connect_group(members, matcher, [cameras[s] for s in sources])[0]
+        return connect_group(members, cached, [cameras[s] for s in sources])[0]
 
     return source_tracks
 
