@@ -14,8 +14,9 @@ default ``group``). All runs use the same known camera and seed. ``--weights FIL
 CoMatcher runs a multi-view file (``reconstruct --weights``); ``--suffix`` names their folders
 apart (``disk_comatcher_SUFFIX``), e.g. ``--methods disk+comatcher --reuse-features --weights
 out/training/v2/run_late/comatcher_mv_best.pt --suffix v2``; ``--weights untrained`` gives zero
-gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation on or off. ``kangaroo-wide`` and
-``milk-wide`` are wide-baseline subsets of the real validation sets (tuning data).
+gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation on or off.
+``kangaroo-wide`` and ``milk-wide`` are wide-baseline subsets of the real validation sets
+(tuning data).
 """
 
 from __future__ import annotations
