@@ -48,8 +48,8 @@ test: setup browser
 	$(BIN)/python -m pytest -q --durations=15
 
 lint: setup
-	$(BIN)/ruff check groupmatch cli tests benchmarks
-	$(BIN)/ruff format --check groupmatch cli tests benchmarks
+	$(BIN)/ruff check groupmatch groupmatch_cli tests benchmarks
+	$(BIN)/ruff format --check groupmatch groupmatch_cli tests benchmarks
 
 bench: setup
 	$(BIN)/python benchmarks/bench_reconstruct.py

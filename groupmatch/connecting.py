@@ -6,6 +6,7 @@ also the intra-group part of ``matches.h5``.
 from __future__ import annotations
 
 import itertools
+import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -15,8 +16,8 @@ from tqdm import tqdm
 
 from .colmap_db import verify_pair
 from .config import ConnectingConfig
-from .io import atomic_h5, list_pairs_in_matches, names_to_pair, write_matches
-from .tracks import build_tracks, group_key, list_track_groups, write_tracks
+from .io import atomic_h5, names_to_pair, pair_contexts, write_matches
+from .tracks import build_tracks, group_key, list_track_groups, renumber_tracks, write_tracks
 
 PairMatcher = Callable[[list[tuple[dict, dict]]], list[tuple[np.ndarray, np.ndarray]]]
 
@@ -92,20 +93,25 @@ def run(
     max_error: float = 4.0,
     progress: bool = True,
     min_track_score: float = DEFAULT_MIN_TRACK_SCORE,
-) -> Path:
-    """Connect every group of two or more images not yet in ``tracks_path``.
+) -> int:
+    """Connect every group of two or more images not yet in ``tracks_path``; returns how many
+    were connected in this call.
 
     ``read(name)`` returns an image's features. Each group's tracks and its verified member
     pairs are committed together, so an interrupted run resumes at the first unfinished group.
+    A group stored with the same members (under any key: the photos changed and the groups
+    were renumbered) keeps its tracks.
     """
-    # a group is done when its tracks and its member pairs' matches are both stored (matches.h5
-    # may have been deleted since)
+    renumber_tracks(tracks_path, [list(g) for g in groups])
+    # a group is done when its tracks and its member pairs' matches (matched as this group's,
+    # not as another group's or pass's) are both stored; matches.h5 may have been deleted since
     with_tracks = set(list_track_groups(tracks_path))
-    stored = list_pairs_in_matches(matches_path)
+    contexts = pair_contexts(matches_path)
 
     def done(k: int, members: Sequence[str]) -> bool:
+        context = group_context(members)
         return group_key(k) in with_tracks and all(
-            names_to_pair(a, b) in stored or names_to_pair(b, a) in stored
+            contexts.get(names_to_pair(a, b), "") == context
             for a, b in itertools.combinations(members, 2)
         )
 
@@ -114,11 +120,17 @@ def run(
         feats = [read(n) for n in members]
         cams = [cameras[n] for n in members] if cameras else None
         track_ids, verified = connect_group(feats, matcher, cams, seed, max_error, min_track_score)
+        context = group_context(members)
         with atomic_h5(matches_path) as fd:
             for (i, j), (m0, s0) in verified.items():
-                write_matches(fd, members[i], members[j], m0, s0)
+                write_matches(fd, members[i], members[j], m0, s0, context)
         write_tracks(tracks_path, group_key(k), list(members), track_ids)
-    return tracks_path
+    return len(todo)
+
+
+def group_context(members: Sequence[str]) -> str:
+    """The ``context`` of a member pair in ``matches.h5``: the group it was matched in."""
+    return json.dumps({"group": list(members)})
 
 
 def intra_pair_keys(groups: Sequence[Sequence[str]]) -> set[str]:

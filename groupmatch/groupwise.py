@@ -8,6 +8,7 @@ stored already are skipped, so an interrupted run resumes.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
@@ -16,16 +17,27 @@ import numpy as np
 from tqdm import tqdm
 
 from .executor import LocalExecutor, identity
-from .io import atomic_h5, list_pairs_in_matches, names_to_pair, write_matches
+from .io import atomic_h5, delete_pairs, names_to_pair, pair_contexts, write_matches
 from .matching import match_pairs
-from .schedule import Schedule
-from .tracks import group_key, read_tracks
+from .schedule import Pass, Schedule
+from .tracks import group_key, read_tracks, track_group_members
 
 CHUNK = 16  # passes per atomic commit of matches.h5
 
 
 def _stored(done: set[str], a: str, b: str) -> bool:
     return names_to_pair(a, b) in done or names_to_pair(b, a) in done
+
+
+def _reverse(pair: str) -> str:
+    a, b = pair.split("/")
+    return f"{b}/{a}"
+
+
+def _pass_context(group: Sequence[str], names: Sequence[str], p: Pass) -> str:
+    """The ``context`` of a pass's pairs in ``matches.h5``: its group, sources and target."""
+    sources = [names[s] for s in p.sources]
+    return json.dumps({"group": list(group), "sources": sources, "target": names[p.target]})
 
 
 def _match_pass(comatcher, item: tuple[dict, list[dict], list[np.ndarray]]) -> list:
@@ -47,8 +59,30 @@ def run(
     executor=None,
 ) -> dict:
     """Run the cross-group part of ``schedule`` (indices into ``names``), the passes and the
-    pairwise rest on ``executor`` (default: this process); returns counts."""
-    done = list_pairs_in_matches(matches_path)
+    pairwise rest on ``executor`` (default: this process); returns counts.
+
+    A stored pair is kept only when it was matched the way this schedule matches it (the same
+    pass of the same group, or on its own): after the photos changed, the passes of groups
+    that did not change are not run again."""
+    members = track_group_members(tracks_path)
+    contexts = pair_contexts(matches_path)
+    pass_context = {
+        id(p): _pass_context(members[group_key(p.group)], names, p) for p in schedule.passes
+    }
+    wanted = {
+        names_to_pair(names[s], names[p.target]): pass_context[id(p)]
+        for p in schedule.passes
+        for s in p.sources
+    }
+    wanted.update({names_to_pair(names[a], names[b]): None for a, b in schedule.pairwise})
+    stale = [
+        key
+        for pair, context in wanted.items()
+        for key in (pair, _reverse(pair))
+        if key in contexts and contexts[key] != context
+    ]
+    delete_pairs(matches_path, stale)
+    done = set(contexts) - set(stale)
     todo = [
         p
         for p in schedule.passes
@@ -75,7 +109,7 @@ def run(
             for p in todo[start : start + CHUNK]:
                 target = names[p.target]
                 for s, (m0, s0) in zip(p.sources, next(results), strict=True):
-                    write_matches(fd, names[s], target, m0, s0)
+                    write_matches(fd, names[s], target, m0, s0, pass_context[id(p)])
                 bar.update()
     bar.close()
     pairwise = [(names[a], names[b]) for a, b in schedule.pairwise]

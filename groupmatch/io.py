@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import json
 import os
 import re
 import shlex
@@ -228,15 +229,24 @@ def read_features(path: Path | str, name: str) -> dict[str, np.ndarray]:
 
 
 def write_matches(
-    fd: h5py.File, name0: str, name1: str, matches0: np.ndarray, scores0: np.ndarray
+    fd: h5py.File,
+    name0: str,
+    name1: str,
+    matches0: np.ndarray,
+    scores0: np.ndarray,
+    context: str | None = None,
 ) -> None:
-    """Write the matches of one pair into an open file (hloc layout)."""
+    """Write the matches of one pair into an open file (hloc layout). ``context``: what else
+    the matches depend on (the group of a connecting or CoMatcher pass), kept as the pair's
+    ``context`` attribute; none for a pair matched on its own."""
     key = names_to_pair(name0, name1)
     if key in fd:
         del fd[key]
     grp = fd.create_group(key)
     grp.create_dataset("matches0", data=np.asarray(matches0, np.int32))
     grp.create_dataset("matching_scores0", data=np.asarray(scores0, np.float32))
+    if context is not None:
+        grp.attrs["context"] = context
 
 
 def find_pair(fd: h5py.File, name0: str, name1: str) -> tuple[str, bool] | None:
@@ -287,15 +297,41 @@ def list_pairs_in_matches(path: Path | str) -> set[str]:
         return set(_walk_groups(fd, ("matches0",)))
 
 
-def prune_matches(path: Path | str, names: set[str] | list[str]) -> int:
-    """Delete from ``matches.h5`` every pair with one of ``names``; returns how many."""
-    keys = {n.replace("/", "-") for n in names}
-    gone = [k for k in list_pairs_in_matches(path) if set(k.split("/")) & keys]
+def pair_contexts(path: Path | str) -> dict[str, str | None]:
+    """The ``context`` of every pair stored in a matches file (None: matched on its own)."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    with h5py.File(path, "r") as fd:
+        return {
+            key: (str(fd[key].attrs["context"]) if "context" in fd[key].attrs else None)
+            for key in _walk_groups(fd, ("matches0",))
+        }
+
+
+def delete_pairs(path: Path | str, keys) -> int:
+    """Delete the pairs ``keys`` (pair keys) from a matches file; returns how many were there."""
+    stored = list_pairs_in_matches(path)
+    gone = [k for k in keys if k in stored]
     if gone:
         with atomic_h5(path) as fd:
             for key in gone:
                 del fd[key]
     return len(gone)
+
+
+def prune_matches(path: Path | str, names: set[str] | list[str]) -> int:
+    """Delete from ``matches.h5`` every pair with one of ``names``, or matched in the context
+    of a group that holds one (a CoMatcher pass reads all its group's tracks); returns how
+    many."""
+    names = set(names)
+    keys = {n.replace("/", "-") for n in names}
+
+    def involved(key: str, context: str | None) -> bool:
+        group = json.loads(context).get("group", []) if context else []
+        return bool(set(key.split("/")) & keys or names.intersection(group))
+
+    return delete_pairs(path, [k for k, c in pair_contexts(path).items() if involved(k, c)])
 
 
 def read_pairs(path: Path | str) -> list[tuple[str, str]]:

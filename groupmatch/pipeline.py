@@ -203,7 +203,7 @@ def _sync_image_list(out_dir: Path, image_dir: Path, names: list[str]) -> None:
     if state.get("images") != names:
         remove_outputs(
             out_dir,
-            ("overlap.npy", "overlap.json", "images.txt", "pairs.txt", "groups.json", "tracks.h5")
+            ("overlap.npy", "overlap.json", "images.txt", "pairs.txt", "groups.json")
             + ("database.db",)
             + ("sparse", "summary.json", "report.html", "report"),
         )
@@ -332,7 +332,11 @@ def stage_grouping(out_dir: Path, names: list[str], config: Config) -> list[list
         write_groups(path, [[names[i] for i in g] for g in groups], params)
     groups, _ = read_groups(path)
     logger.info("groups: %s", summarize_groups(groups))
-    return groups
+    # members in image order, not in the order Algorithm 1 added them (groups.json keeps that):
+    # the work on a group depends on its members' order (pair directions), and a group that a
+    # changed collection forms again from the same photos is then the same work, kept
+    index = {n: i for i, n in enumerate(names)}
+    return [sorted(g, key=index.__getitem__) for g in groups]
 
 
 def group_size_histogram(groups) -> dict[str, int]:
@@ -447,7 +451,7 @@ def _locked_reconstruct(image_dir, out_dir, config, names, known_camera, overwri
         if changes:
             logger.info("%s since the last run", describe_changes(changes))
             changed = set(changes["removed"]) | set(changes["replaced"])
-            records.images_changed(changed, keep_pairs=config.matcher.type != "comatcher")
+            records.images_changed(changed)
         records.plan(stage_settings(config.to_dict(), names))  # what changed is redone
         summary_path = out_dir / "summary.json"
         if summary_path.exists() and (out_dir / "sparse").is_dir():
@@ -538,7 +542,7 @@ def _run_stages(
         )
         cameras = cameras_by_name(image_dir, names, features_path, known_camera)
         with stage("connecting"):
-            connecting.run(
+            connected = connecting.run(
                 groups,
                 cache.__getitem__,
                 lightglue,
@@ -555,7 +559,7 @@ def _run_stages(
             [[index[n] for n in g] for g in groups], [(index[a], index[b]) for a, b in pairs]
         )
         with stage("matching"):
-            groupwise.run(
+            run_counts = groupwise.run(
                 schedule,
                 names,
                 cache.__getitem__,
@@ -577,6 +581,9 @@ def _run_stages(
             "group_sizes": group_size_histogram(groups),
             **schedule_stats(schedule),
             "intra_pairs": len(intra),
+            # what this run computed: less than the above when it kept an earlier run's work
+            "groups_connected": connected,
+            "passes_run": run_counts["passes_run"],
         }
     else:
         with stage("matching"):

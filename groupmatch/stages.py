@@ -20,6 +20,7 @@ from pathlib import Path
 from .config import comatcher_weights, diff_configs
 from .errors import GroupmatchError
 from .io import atomic_write, prune_matches, remove_outputs
+from .tracks import prune_tracks
 
 logger = logging.getLogger("groupmatch")
 
@@ -196,17 +197,20 @@ class StageRecords:
             self.records.pop(stage, None)
         self.save()
 
-    def images_changed(self, changed: set[str], keep_pairs: bool) -> None:
+    def images_changed(self, changed: set[str]) -> None:
         """After photos were added, removed or replaced (``changed``: the removed and replaced
-        ones) every stage after the features is redone; with ``keep_pairs`` (a pairwise
-        matcher: a pair's matches depend on its two images alone) ``matches.h5`` keeps the
-        pairs of unchanged images, so that only the others are matched again."""
+        ones) every stage after the features is redone, but ``matches.h5`` and ``tracks.h5``
+        keep what does not involve a changed photo: the pairs of unchanged images, the groups
+        of unchanged images. Connecting and matching then redo only what is missing or was
+        matched in another context (``connecting.run``, ``groupwise.run``)."""
         later = [s for s in STAGES if s != "features"]
         matches = self.out_dir / "matches.h5"
-        if not (keep_pairs and matches.exists() and "matching" in self.records):
+        if not (matches.exists() and "matching" in self.records):
             self.remove(later)
             return
         prune_matches(matches, changed)
+        if (self.out_dir / "tracks.h5").exists():
+            prune_tracks(self.out_dir / "tracks.h5", changed)
         self.remove([s for s in later if s not in ("connecting", "matching")])
 
     def plan(self, settings: dict[str, dict | None]) -> list[str]:

@@ -305,3 +305,55 @@ def list_track_groups(path: Path | str) -> list[str]:
         return []
     with h5py.File(path, "r") as fd:
         return sorted(k for k in fd.keys() if "track_ids" in fd[k])
+
+
+def track_group_members(path: Path | str) -> dict[str, list[str]]:
+    """The member names of every image group of a tracks file, by key."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    with h5py.File(path, "r") as fd:
+        return {
+            key: [n.decode() if isinstance(n, bytes) else str(n) for n in fd[key].attrs["members"]]
+            for key in fd.keys()
+            if "track_ids" in fd[key]
+        }
+
+
+def _read_all_tracks(path: Path) -> dict[str, tuple[list[str], list[np.ndarray]]]:
+    return {key: read_tracks(path, key) for key in list_track_groups(path)}
+
+
+def prune_tracks(path: Path | str, names: set[str] | Sequence[str]) -> int:
+    """Delete from a tracks file every group with a member in ``names``; returns how many."""
+    path, names = Path(path), set(names)
+    gone = [k for k, (members, _) in _read_all_tracks(path).items() if names & set(members)]
+    if gone:
+        with atomic_h5(path) as fd:
+            for key in gone:
+                del fd[key]
+    return len(gone)
+
+
+def renumber_tracks(path: Path | str, groups: Sequence[Sequence[str]]) -> int:
+    """Keep the stored tracks of every group of ``groups`` (same members, same order) that a
+    tracks file holds under any key, moved to that group's key; drop the rest. After the
+    photos changed, groups that did not change keep their tracks. Returns how many were kept."""
+    path = Path(path)
+    stored = _read_all_tracks(path)
+    if not stored:
+        return 0
+    by_members = {tuple(members): ids for members, ids in stored.values()}
+    keep = {
+        group_key(k): (list(g), by_members[tuple(g)])
+        for k, g in enumerate(groups)
+        if tuple(g) in by_members
+    }
+    if set(keep) == set(stored) and all(stored[k][0] == g for k, (g, _) in keep.items()):
+        return len(keep)  # nothing moves
+    with atomic_h5(path) as fd:
+        for key in list(fd.keys()):
+            del fd[key]
+        for key, (members, ids) in keep.items():
+            _write_group(fd, key, members, ids)
+    return len(keep)

@@ -6,11 +6,11 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from groupmatch_cli.main import main
 from scipy.stats import spearmanr
 
 from groupmatch.evaluate import model_covisibility
 from groupmatch.text import plural
+from groupmatch_cli.main import main
 
 pytestmark = pytest.mark.slow
 

@@ -10,12 +10,13 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 from groupmatch_cli.main import main
 
 import groupmatch
-from groupmatch.io import LOCK, output_lock
+from groupmatch.io import LOCK, output_lock, pair_contexts, read_matches
 
 pytestmark = pytest.mark.slow
 
@@ -203,16 +204,38 @@ def test_photos_removed_replaced_added_between_runs(six_images, tmp_path, monkey
     assert result.exit_code == 0 and "since the last run" not in result.output
 
 
-def test_a_removed_photo_in_a_groupwise_run(six_images, tmp_path):
-    settings = {"features": {"type": "disk", "max_keypoints": 256}}  # CoMatcher, the default
-    photos = tmp_path / "photos"
-    shutil.copytree(six_images, photos)
-    _run(photos, tmp_path / "out", settings)
-    (photos / "003.png").unlink()
+def test_photos_removed_and_replaced_in_a_groupwise_run(tmp_path):
+    """CoMatcher (the default): groups without a changed photo keep their tracks, and their
+    passes against unchanged targets are not run again; the model is a fresh run's."""
+    import cv2
+
+    scene = groupmatch.synthesize(tmp_path / "scene", num_images=12, seed=5, size=(320, 240))
+    photos = scene / "images"
+    settings = {"features": {"type": "disk", "max_keypoints": 256}}
+    first, _ = _run(photos, tmp_path / "out", settings)
+    assert first["groups"] == 3 and first["groups_connected"] == 3
+    assert first["passes_run"] == first["passes"] > 6
+    (photos / "011.png").unlink()
+    blurred = cv2.GaussianBlur(cv2.imread(str(photos / "009.png")), (0, 0), 1.0)
+    cv2.imwrite(str(photos / "009.png"), blurred)  # in the group of 011
     result = cli("reconstruct", photos, tmp_path / "out", "--max-keypoints", 256)
     assert result.exit_code == 0, result.output
-    assert result.output.strip().endswith("1 image removed since the last run")
+    assert result.output.strip().endswith("1 image removed, 1 replaced since the last run")
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     same, _ = _run(photos, tmp_path / "fresh", settings)
-    assert summary["registered"] == same["registered"] == 5
+    assert summary["groups"] == same["groups"] == 3
+    # the group of 011 and 009 is connected again, the other two are kept, and so are their
+    # passes against each other
+    assert summary["groups_connected"] == 1 and same["groups_connected"] == 3
+    assert summary["passes"] == same["passes"] and summary["passes_run"] < summary["passes"]
+    # every pair was matched as a fresh run matches it (kept or not)
+    rerun, fresh = (pair_contexts(d / "matches.h5") for d in (tmp_path / "out", tmp_path / "fresh"))
+    assert all(rerun[k] == c for k, c in fresh.items())
+    for key in fresh:
+        a, b = key.split("/")
+        m_rerun, m_fresh = (
+            read_matches(d / "matches.h5", a, b)[0] for d in (tmp_path / "out", tmp_path / "fresh")
+        )
+        assert np.array_equal(m_rerun, m_fresh), key
+    assert summary["registered"] == same["registered"] == 11
     assert abs(summary["num_points3D"] - same["num_points3D"]) <= 0.01 * same["num_points3D"]

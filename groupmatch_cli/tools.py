@@ -1,6 +1,6 @@
 """Commands on a finished run: ``export``, ``viz matches|groups|tracks`` and ``report``.
 
-cli/main.py registers them: ``main.add_command(export)``, ``main.add_command(viz)``,
+groupmatch_cli/main.py registers them: ``main.add_command(export)``, ``main.add_command(viz)``,
 ``main.add_command(report)``.
 """
 
