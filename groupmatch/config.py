@@ -35,8 +35,12 @@ class FeaturesConfig:
 
 @dataclass
 class PairsConfig:
-    mode: str = "retrieval"  # retrieval | exhaustive | file
+    mode: str = "retrieval"  # retrieval | exhaustive | sequential | file
     file: str | None = None  # mode file: hloc's "name0 name1" list of the pairs to match
+    # mode sequential (video frames, in name order): each frame with its next `window` frames,
+    # and with its `loop_candidates` most similar frames beyond them (loop closures)
+    window: int = 10
+    loop_candidates: int = 5
     min_overlap: float = 0.1
     top_k: int = 20
     overlap: str | None = None  # a user's co-visibility (.npy, N x N) instead of the estimate
@@ -117,7 +121,7 @@ class Config:
 
 CHOICES = {
     ("features", "type"): ("disk", "sift"),
-    ("pairs", "mode"): ("retrieval", "exhaustive", "file"),
+    ("pairs", "mode"): ("retrieval", "exhaustive", "sequential", "file"),
     ("grouping", "score_norm"): ("group", "degree"),
     ("matcher", "type"): ("comatcher", "lightglue", "nn"),
     ("mapping", "mapper"): ("incremental", "global"),
@@ -204,6 +208,8 @@ def validate(config: Config, source: str) -> Config:
     need(0 <= score <= 1, "connecting.min_track_score", "in [0, 1]")
     need(config.verification.max_error > 0, "verification.max_error", "positive")
     need(config.pairs.mode != "file" or bool(config.pairs.file), "pairs.file", "set for mode file")
+    need(config.pairs.window >= 1, "pairs.window", "at least 1 frame")
+    need(config.pairs.loop_candidates >= 0, "pairs.loop_candidates", "at least 0")
     threads = config.mapping.num_threads
     need(threads == -1 or threads >= 1, "mapping.num_threads", "-1 (every core) or at least 1")
     cpus = config.executor.num_cpus

@@ -250,10 +250,19 @@ def stage_overlap(
     from .retrieval import exhaustive_pairs
     from .retrieval import run as run_retrieval
 
+    conf = {
+        "min_overlap": config.pairs.min_overlap,
+        "top_k": config.pairs.top_k,
+        "seed": config.seed,
+    }
+    if config.pairs.mode == "sequential":
+        conf.update(
+            sequential_window=config.pairs.window, loop_candidates=config.pairs.loop_candidates
+        )
     paths = run_retrieval(
         features_path,
         out_dir,
-        {"min_overlap": config.pairs.min_overlap, "top_k": config.pairs.top_k, "seed": config.seed},
+        conf,
         executor=executor,
         overlap_path=config.pairs.overlap,
         names_path=config.pairs.overlap_names,
@@ -499,10 +508,11 @@ def _run_stages(
 ) -> dict:
     settings = stage_settings(config.to_dict(), names)
     timings: dict[str, float] = {}
+    memory: dict[str, float | None] = {}
     counts: dict[str, int] = {}
 
-    def stage(name: str):  # records the stage's settings, and its time in timings
-        return records.run(name, settings[name], timings)
+    def stage(name: str):  # records the stage's settings, its time and peak memory
+        return records.run(name, settings[name], timings, memory)
 
     if executor.name == "ray" and config.device != "cpu":
         # Ray tasks ask for no GPU, and the matchers are sent to them as they are built
@@ -640,6 +650,7 @@ def _run_stages(
         **counts,
         skipped_images=[n for n, _ in skipped],
         timings=timings,
+        peak_memory_mb=memory,
     )
     _write_summary(out_dir, summary)
     from .report import write_report

@@ -2,7 +2,8 @@
 
 1. a VLAD global descriptor per image, on a codebook learned (seeded k-means) on the collection;
 2. the candidate pairs: all of them up to ``exhaustive_below`` images, else each image with its
-   ``top_k`` most similar images;
+   ``top_k`` most similar images; for the frames of a video (``sequential_window``), each frame
+   with its next frames and its most similar frames further away (loop closures);
 3. a cheap geometric check of each candidate: mutual nearest neighbours (with a ratio test)
    among the ``num_check_features`` strongest features, then MAGSAC++ on the fundamental matrix
    (OpenCV's USAC on a generator seeded with ``seed``);
@@ -16,7 +17,7 @@
 
 The pairs to match (``pairs.txt``) are every candidate, whatever its check said (the check is
 for grouping; a pair it misses may still be matched and verified by the matcher), plus the
-pairs outside the shortlist that share tracks (``O >= min_overlap``).
+pairs outside the shortlist that share tracks (``O >= min_overlap``; not for video frames).
 
 ``O`` is symmetric, its diagonal is 1, and it is deterministic for a given ``seed``. Time and
 memory grow linearly in N for a fixed ``top_k``: the codebook is learned on a fixed-size sample,
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from functools import partial
 from pathlib import Path
 
@@ -53,6 +55,10 @@ default_conf = {
     "min_inliers": 10,  # fewer: the pair adds no tracks (unrelated views reach up to 9)
     "third_views": True,  # count tracks shared through third views, as a reconstruction does
     "min_overlap": 0.1,  # pairs beyond the candidates are matched from this overlap up
+    # frames of a video: each with its next ``sequential_window`` frames (name order) and its
+    # ``loop_candidates`` most similar frames beyond them, instead of the shortlist
+    "sequential_window": None,
+    "loop_candidates": 5,
     "block_size": 1024,  # rows of the similarity matrix computed at once
     "check_batch": 16,  # images whose check similarities to one image are computed at once
     "seed": 0,
@@ -172,6 +178,47 @@ def shortlist(descs: np.ndarray, top_k: int, block_size: int = 1024) -> list[tup
         for r, nbrs in enumerate(order):
             i = r + start
             pairs.update((min(i, j), max(i, j)) for j in nbrs.tolist())
+    return sorted(pairs)
+
+
+def frame_order(names: list[str]) -> list[int]:
+    """Indices of ``names`` in the order of their frames: numbers compared as numbers, so
+    ``frame_9`` comes before ``frame_10``."""
+
+    def key(k: int):
+        parts = re.split(r"(\d+)", names[k])
+        return [(0, int(p), "") if p.isdigit() else (1, 0, p) for p in parts], names[k]
+
+    return sorted(range(len(names)), key=key)
+
+
+def sequential_pairs(
+    n: int,
+    window: int,
+    descs: np.ndarray | None = None,
+    num_loop: int = 0,
+    block_size: int = 1024,
+) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, sorted, of ``n`` frames in order: each frame with its next
+    ``window`` frames, and (with ``descs``, (N, D) L2-normalised global descriptors of the
+    frames in that order) with its ``num_loop`` most similar frames more than ``window``
+    frames away: the loop closures of a path that comes back, as COLMAP's sequential matcher
+    finds them with its vocabulary tree."""
+    if window < 1:
+        raise ValueError(f"the window must be at least 1 frame, got {window}")
+    pairs = {(i, j) for i in range(n) for j in range(i + 1, min(n, i + window + 1))}
+    if descs is not None and num_loop > 0:
+        if len(descs) != n:
+            raise ValueError(f"{len(descs)} descriptors for {n} frames")
+        for start in range(0, n, block_size):
+            sim = descs[start : start + block_size] @ descs.T
+            rows = np.arange(start, start + len(sim))
+            near = np.abs(rows[:, None] - np.arange(n)[None]) <= window
+            sim[near] = -np.inf
+            order = np.argsort(-sim, axis=1, kind="stable")[:, :num_loop]
+            for r, nbrs in enumerate(order):
+                i = int(rows[r])
+                pairs.update((min(i, j), max(i, j)) for j in nbrs.tolist() if not near[r, j])
     return sorted(pairs)
 
 
@@ -305,9 +352,17 @@ def check_pairs(
 
 def candidate_pairs(features_path: Path, names: list[str], conf: dict) -> list[tuple[int, int]]:
     """The pairs to check and match: all of them up to ``exhaustive_below`` images, else the
-    retrieval shortlist of the VLAD descriptors."""
+    retrieval shortlist of the VLAD descriptors; frames of a video (``sequential_window``):
+    :func:`sequential_pairs` in :func:`frame_order`, whatever their number."""
     conf = _conf(conf)
     n = len(names)
+    if conf["sequential_window"] is not None:
+        order = frame_order(names)
+        descs = None
+        if conf["loop_candidates"] > 0 and n > conf["sequential_window"] + 1:
+            descs = global_descriptors(features_path, [names[k] for k in order], conf)
+        seq = sequential_pairs(n, conf["sequential_window"], descs, conf["loop_candidates"])
+        return sorted({tuple(sorted((order[a], order[b]))) for a, b in seq})
     if n <= conf["exhaustive_below"] or conf["top_k"] >= n - 1:
         return [(i, j) for i in range(n) for j in range(i + 1, n)]
     descs = global_descriptors(features_path, names, conf)
@@ -503,6 +558,9 @@ def run(
     np.save(tmp, overlap)
     os.replace(tmp, paths["overlap"])
     atomic_write(paths["images"], "".join(f"{n}\n" for n in names))
-    write_pairs(paths["pairs"], pairs_to_match(overlap, names, candidates, conf["min_overlap"]))
+    # video frames: the window and the loop closures only, as COLMAP's sequential matcher (the
+    # tracks of a long shot reach far along it, and every co-visible pair would be many)
+    extend = conf["min_overlap"] if conf["sequential_window"] is None else np.inf
+    write_pairs(paths["pairs"], pairs_to_match(overlap, names, candidates, extend))
     atomic_write(paths["stamp"], json.dumps(stamp, indent=1))
     return paths

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -87,6 +88,10 @@ def stage_settings(config: dict, images: list[str] | None = None) -> dict[str, d
     Every other key is in ``RESUMABLE_KEYS``."""
     comatcher = config["matcher"]["type"] == "comatcher"
     overlap = _pick(config, "pairs", "seed")
+    if config["pairs"]["mode"] != "sequential":  # their settings matter to that mode only
+        overlap["pairs"] = {
+            k: v for k, v in overlap["pairs"].items() if k not in ("window", "loop_candidates")
+        }
     if images is not None:
         overlap["images"] = names_digest(images)
     if config["pairs"]["mode"] == "file" and config["pairs"]["file"]:
@@ -112,6 +117,27 @@ def stage_settings(config: dict, images: list[str] | None = None) -> dict[str, d
         "verification": _pick(config, "verification", "camera", "seed"),
         "mapping": _pick(config, "mapping", "camera", "seed"),
     }
+
+
+def reset_peak_memory() -> bool:
+    """Reset this process's peak resident memory (Linux: ``/proc/self/clear_refs``); False
+    where that cannot be done."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fd:
+            fd.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_memory_mb() -> float | None:
+    """This process's peak resident memory since its start or the last reset, in MB."""
+    try:
+        with open("/proc/self/status") as fd:
+            found = re.search(r"VmHWM:\s+(\d+) kB", fd.read())
+    except OSError:
+        return None
+    return round(int(found.group(1)) / 1024, 1) if found else None
 
 
 def _fingerprint(paths: list[Path]) -> list:
@@ -260,10 +286,14 @@ class StageRecords:
         self.remove(after)
 
     @contextmanager
-    def run(self, stage: str, settings: dict, timings: dict | None = None):
+    def run(
+        self, stage: str, settings: dict, timings: dict | None = None, memory: dict | None = None
+    ):
         """Around a stage: record it as started with ``settings``; at the end mark it done and
         add its time, unless it found its work already done (its files did not change).
-        ``timings[stage]`` becomes the stage's time over the runs that computed it."""
+        ``timings[stage]`` becomes the stage's time over the runs that computed it, and
+        ``memory[stage]`` the peak resident memory of this process during it (MB; None where
+        the peak cannot be reset, off Linux)."""
         record = self.records.get(stage)
         paths = self._paths(stage, required=True)
         if (
@@ -274,6 +304,7 @@ class StageRecords:
             record = self.records[stage] = {"settings": settings, "done": False, "seconds": 0.0}
             self.save()
         before = _fingerprint(paths)
+        measured = reset_peak_memory()
         start = time.perf_counter()
         try:
             yield record
@@ -288,3 +319,5 @@ class StageRecords:
         self.save()
         if timings is not None:
             timings[stage] = record["seconds"]
+        if memory is not None:
+            memory[stage] = peak_memory_mb() if measured else None

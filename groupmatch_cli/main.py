@@ -91,9 +91,16 @@ RESIZE_HELP = "Longest image side for feature extraction, in pixels."
 )
 @click.option(
     "--pairs",
-    type=click.Choice(["retrieval", "exhaustive"]),
+    type=click.Choice(["retrieval", "exhaustive", "sequential"]),
     help="Which pairs to match: retrieval: those of the overlap estimate (pairs.txt); "
-    f"exhaustive: every pair. {config_default('pairs.mode')}",
+    "exhaustive: every pair; sequential: video frames in name order, each with the next "
+    "few frames (the window) and its most similar frames further on. "
+    f"{config_default('pairs.mode')}",
+)
+@click.option(
+    "--window",
+    type=click.IntRange(min=1),
+    help=f"Sequential pairs: the frames matched after each frame. {config_default('pairs.window')}",
 )
 @click.option(
     "--pairs-file",
@@ -166,6 +173,7 @@ def reconstruct(
     resize_max,
     matcher,
     pairs,
+    window,
     pairs_file,
     image_list,
     overlap_path,
@@ -207,6 +215,7 @@ def reconstruct(
             features__resize_max=resize_max,
             matcher__type=matcher,
             pairs__mode=pairs,
+            pairs__window=window,
             pairs__file=pairs_file,
             pairs__overlap=overlap_path,
             pairs__overlap_names=names_path,

@@ -108,9 +108,14 @@ def test_every_setting_belongs_to_a_stage_or_changes_no_output():
 
     config = Config().to_dict()  # CoMatcher: every stage takes part
     recorded = set()
-    for settings in stage_settings(config).values():
-        recorded |= _leaves(settings)
+    for mode in ("retrieval", "sequential"):  # pairs.window and loop_candidates: sequential's
+        with_mode = {**config, "pairs": {**config["pairs"], "mode": mode}}
+        for settings in stage_settings(with_mode).values():
+            recorded |= _leaves(settings)
     assert _leaves(config) - recorded == RESUMABLE_KEYS
+    # ... and recorded only there: another window keeps a retrieval run's files
+    other = {**config, "pairs": {**config["pairs"], "window": 3}}
+    assert stage_settings(other) == stage_settings(config)
     # --overwrite removes every stage's files
     assert {name for files in STAGE_FILES.values() for name in files} <= set(OUTPUT_FILES)
     assert "stages.json" in OUTPUT_FILES
@@ -132,3 +137,23 @@ def test_the_comatcher_file_is_recorded_by_content(tmp_path):
     path.write_bytes(b"retrained")  # the same path, another file: its matches are redone
     second = stage_settings(config)
     assert second["matching"] != first["matching"] and second["connecting"] == first["connecting"]
+
+
+def test_stage_records_keep_each_stage_peak_memory(tmp_path):
+    import sys
+
+    import numpy as np
+
+    from groupmatch.stages import StageRecords
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the per-stage peak needs /proc/self/clear_refs")
+    records, timings, memory = StageRecords(tmp_path), {}, {}
+    with records.run("features", {"x": 1}, timings, memory):
+        big = np.ones(50_000_000)  # 400 MB, touched
+        del big
+    with records.run("overlap", {"x": 1}, timings, memory):
+        small = np.ones(1_000_000)
+        del small
+    assert memory["features"] >= memory["overlap"] + 350  # the peak was reset between stages
+    assert set(timings) == set(memory) == {"features", "overlap"}

@@ -30,8 +30,9 @@ def test_synthetic_scene(synth_scene, tmp_path, method):
     features, matcher = method.split("+")
     out = tmp_path / "out"
     args = ["reconstruct", synth_scene / "images", out, "--features", features, "--quiet"]
-    args += ["--matcher", matcher]
-    cli(*args, "--max-keypoints", 1024)
+    # CoMatcher at 512 keypoints: 84 s instead of 134 s at 1024 on 2 cores, the same checks
+    args += ["--matcher", matcher, "--max-keypoints", 512 if matcher == "comatcher" else 1024]
+    cli(*args)
     metrics = evaluate(out / "sparse" / "0", synth_scene / "gt")
     assert metrics["registered"] >= 19
     assert metrics["rot_err_median_deg"] < 0.5
@@ -41,17 +42,11 @@ def test_synthetic_scene(synth_scene, tmp_path, method):
     assert summary["pairs"] > 0
     if matcher == "comatcher":
         assert_groupwise_ran(summary, out)
-    # a rerun resumes: every stage is already done, the model is untouched
+    # a rerun resumes: every stage is already done, the model is untouched (another mapper
+    # redoes only mapping: test_reliability.py::test_changing_the_mapper_redoes_only_mapping)
     stamp = (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns
-    cli(*args, "--max-keypoints", 1024)
+    cli(*args)
     assert (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns == stamp
-    # another mapper: only mapping is redone
-    features_stamp = (out / "features.h5").stat().st_mtime_ns
-    cli(*args, "--max-keypoints", 1024, "--mapper", "global")
-    log = (out / "log.txt").read_text()
-    assert "settings changed (mapping.mapper): redoing mapping\n" in log
-    assert (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns != stamp
-    assert (out / "features.h5").stat().st_mtime_ns == features_stamp
 
 
 def assert_groupwise_ran(summary: dict, out, min_grouped: float = 0.7, min_pass_share=0.3):
@@ -143,3 +138,37 @@ def test_fountain_with_true_intrinsics(fountain, tmp_path):
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     # the known camera stays fixed
     assert list(next(iter(rec.cameras.values())).params) == pytest.approx(list(cam.params))
+
+
+def test_video_frames_with_sequential_pairs(tmp_path):
+    """``--pairs sequential`` on a camera path that comes back to its start (one turn around
+    the scene, 15 degrees a frame): every pair of the window, loop closures across the seam,
+    groups of neighbouring frames, and every frame registered near the true poses."""
+    from groupmatch.io import read_pairs
+    from groupmatch.synthetic import synthesize
+
+    n, window = 24, 2
+    scene = tmp_path / "video"
+    synthesize(scene, num_images=n, seed=3, size=(320, 240), spacing=15)
+    out = tmp_path / "out"
+    cli("reconstruct", scene / "images", out, "--pairs", "sequential", "--window", window,
+        "--max-keypoints", 384, "--quiet")  # fmt: skip
+    names = (out / "images.txt").read_text().split()
+    pairs = {tuple(sorted(p)) for p in read_pairs(out / "pairs.txt")}
+    assert {
+        (names[i], names[j]) for i in range(n) for j in range(i + 1, min(n, i + window + 1))
+    } <= pairs
+    truth = np.load(scene / "gt" / "covisibility.npy")
+    seam = {(names[i], names[j]) for i in range(window) for j in range(n - window, n)}
+    closing = {p for p in seam if truth[names.index(p[0]), names.index(p[1])] >= 0.3}
+    assert len(closing) >= 2 and closing <= pairs  # the loop closes
+    assert len(pairs) <= 10 * n  # the window and a few candidates a frame, not every pair
+    summary = json.loads((out / "summary.json").read_text())
+    assert_groupwise_ran(summary, out)
+    for group in json.loads((out / "groups.json").read_text())["groups"]:
+        frames = sorted(names.index(m) for m in group)
+        span = min(frames[-1] - frames[0], n - (frames[-1] - frames[0]))
+        assert span <= 2 * window, group  # neighbours on the path (across the seam too)
+    metrics = evaluate(out / "sparse" / "0", scene / "gt")
+    assert metrics["registered"] == n
+    assert metrics["rot_err_median_deg"] < 0.5

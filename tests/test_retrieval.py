@@ -34,6 +34,29 @@ def test_shortlist_hand_made():
     assert retrieval.shortlist(_unit2d([0, 20, 20, 90]), 1) == [(0, 1), (1, 2), (1, 3)]
 
 
+def test_frame_order_compares_numbers_as_numbers():
+    names = ["f10.png", "f9.png", "f100.png", "a.png", "f2.png"]
+    assert [names[k] for k in retrieval.frame_order(names)] == [
+        "a.png", "f2.png", "f9.png", "f10.png", "f100.png",
+    ]  # fmt: skip
+
+
+def test_sequential_pairs_window_and_loop_closures():
+    assert retrieval.sequential_pairs(4, 1) == [(0, 1), (1, 2), (2, 3)]
+    assert retrieval.sequential_pairs(4, 2) == [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3)]
+    assert retrieval.sequential_pairs(3, 5) == [(0, 1), (0, 2), (1, 2)]
+    # a path that comes back: frame 7 looks like frame 0, frame 6 like frame 1
+    descs = _unit2d([0, 40, 80, 120, 160, 200, 41, 1])
+    loops = retrieval.sequential_pairs(8, 2, descs, num_loop=1)
+    window = retrieval.sequential_pairs(8, 2)
+    # each frame with its nearest beyond 2 frames: 0-7 and 1-6 close the loop; 2 and 3 find 6,
+    # 4 finds 1, 5 finds 2 (their nearer neighbours are inside the window)
+    assert sorted(set(loops) - set(window)) == [(0, 7), (1, 4), (1, 6), (2, 5), (2, 6), (3, 6)]
+    assert retrieval.sequential_pairs(8, 2, descs, num_loop=0) == window
+    with pytest.raises(ValueError, match="at least 1 frame"):
+        retrieval.sequential_pairs(8, 0)
+
+
 def test_shortlist_grows_linearly():
     rng = np.random.default_rng(0)
     k = 10
