@@ -1,0 +1,135 @@
+"""Pair selection above ``exhaustive_below``: recall of the co-visible pairs against pairs matched.
+
+Synthetic scenes of many views (``groupmatch synth``, views beyond one turn on further rings)
+with their true co-visibility, DISK features. For each shortlist size ``top_k`` the overlap
+stage runs as the pipeline runs it (shortlist, geometric check, tracks, ``pairs.txt`` = the
+candidates and the pairs sharing tracks above ``min_overlap``), and its pairs are compared with
+two references:
+
+- **covisible**: the pairs whose true co-visibility is at least ``--min-truth`` (0.3, the pairs
+  that clearly overlap);
+- **verified**: the pairs that matching every pair verifies: the overlap stage's geometric check
+  (mutual nearest neighbours, MAGSAC) on all pairs, with at least its ``min_inliers`` inliers.
+
+Per scene and ``top_k``: pairs matched per image (pairs / images), recall of each reference,
+and the overlap stage's time. ``top_k`` 20 is the pipeline's default.
+
+    .venv/bin/python benchmarks/bench_pairs.py                        # 60, 100, 200 views
+    .venv/bin/python benchmarks/bench_pairs.py --images 100 --top-k 10 20 --seeds 21
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from groupmatch.features import extract
+from groupmatch.io import list_feature_names
+from groupmatch.retrieval import (
+    _check_features,
+    _conf,
+    candidate_pairs,
+    check_tracks,
+    estimate_overlap,
+    pairs_to_match,
+)
+from groupmatch.synthetic import synthesize
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def synthetic_scene(
+    work: Path, preset: str, num_images: int, seed: int, size: tuple[int, int], max_keypoints: int
+) -> tuple[Path, Path]:
+    """A synthetic scene (views 10 degrees apart, further rings beyond one turn) and its DISK
+    features, each made once under ``work``."""
+    out = work / f"{preset}-{num_images}-{size[0]}x{size[1]}-seed{seed}"
+    if not (out / "gt" / "covisibility.npy").is_file():
+        synthesize(out, num_images=num_images, seed=seed, preset=preset, size=size)
+    features = out / f"disk-{max_keypoints}.h5"
+    conf = {"type": "disk", "max_keypoints": max_keypoints, "resize_max": None}
+    extract(out / "images", features, conf, progress=False)  # skips what is done
+    return out, features
+
+
+def pair_recall(pairs: set[tuple[int, int]], reference: set[tuple[int, int]]) -> float:
+    """The share of ``reference`` pairs (i < j) among ``pairs``."""
+    return len(pairs & reference) / len(reference) if reference else float("nan")
+
+
+def verified_pairs(features: Path, names: list[str]) -> set[tuple[int, int]]:
+    """The pairs the overlap stage's geometric check verifies when it checks every pair."""
+    conf = _conf({})
+    feats = [_check_features(features, n, conf["num_check_features"]) for n in names]
+    every = [(i, j) for i in range(len(names)) for j in range(i + 1, len(names))]
+    return set(check_tracks(feats, every, conf)[1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--images", nargs="+", type=int, default=[60, 100, 200])
+    parser.add_argument("--top-k", nargs="+", type=int, default=[10, 15, 20])
+    parser.add_argument("--presets", nargs="+", default=["easy"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[7])
+    parser.add_argument("--min-truth", type=float, default=0.3)
+    parser.add_argument("--max-keypoints", type=int, default=512)
+    parser.add_argument("--size", nargs=2, type=int, default=[320, 240])
+    parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench_pairs")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+
+    print(
+        "| scene | top_k | pairs / image | recall, co-visible >= "
+        f"{args.min_truth:g} | recall, verified by all pairs | overlap s |"
+    )
+    print("|" + "---|" * 6)
+    rows = []
+    for preset in args.presets:
+        for n in args.images:
+            for seed in args.seeds:
+                out, features = synthetic_scene(
+                    args.work, preset, n, seed, tuple(args.size), args.max_keypoints
+                )
+                names = list_feature_names(features)
+                truth = np.load(out / "gt" / "covisibility.npy")
+                iu = zip(*np.triu_indices(len(names), 1), strict=True)
+                covisible = {(int(i), int(j)) for i, j in iu if truth[i, j] >= args.min_truth}
+                verified = verified_pairs(features, names)
+                for k in args.top_k:
+                    conf = {"top_k": k}
+                    start = time.perf_counter()
+                    candidates = candidate_pairs(features, names, conf)
+                    estimate = estimate_overlap(features, names, conf, candidates=candidates)
+                    found = pairs_to_match(estimate, names, candidates, _conf(conf)["min_overlap"])
+                    seconds = time.perf_counter() - start
+                    index = {name: i for i, name in enumerate(names)}
+                    pairs = {tuple(sorted((index[a], index[b]))) for a, b in found}
+                    row = {
+                        "scene": out.name,
+                        "images": len(names),
+                        "top_k": k,
+                        "pairs": len(pairs),
+                        "pairs_per_image": len(pairs) / len(names),
+                        "covisible": len(covisible),
+                        "verified": len(verified),
+                        "recall_covisible": pair_recall(pairs, covisible),
+                        "recall_verified": pair_recall(pairs, verified),
+                        "seconds": seconds,
+                    }
+                    rows.append(row)
+                    print(
+                        f"| {out.name} | {k} | {row['pairs_per_image']:.1f} "
+                        f"| {row['recall_covisible']:.3f} ({len(covisible)}) "
+                        f"| {row['recall_verified']:.3f} ({len(verified)}) | {seconds:.1f} |",
+                        flush=True,
+                    )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
