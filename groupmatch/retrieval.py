@@ -17,7 +17,9 @@
 
 The pairs to match (``pairs.txt``) are every candidate, whatever its check said (the check is
 for grouping; a pair it misses may still be matched and verified by the matcher), plus the
-pairs outside the shortlist that share tracks (``O >= min_overlap``; not for video frames).
+pairs outside the shortlist that share tracks (``O >= min_overlap``; not for video frames), plus,
+with a shortlist, the pairs that share fewer tracks (``0 < O < min_overlap``, each image's
+``expand`` strongest) and pass the same check.
 
 ``O`` is symmetric, its diagonal is 1, and it is deterministic for a given ``seed``. Time and
 memory grow linearly in N for a fixed ``top_k``: the codebook is learned on a fixed-size sample,
@@ -55,6 +57,9 @@ default_conf = {
     "min_inliers": 10,  # fewer: the pair adds no tracks (unrelated views reach up to 9)
     "third_views": True,  # count tracks shared through third views, as a reconstruction does
     "min_overlap": 0.1,  # pairs beyond the candidates are matched from this overlap up
+    # with a shortlist: each image's pairs that share tracks but stay under min_overlap, up to
+    # this many, are checked too; those that pass are matched
+    "expand": 20,
     # frames of a video: each with its next ``sequential_window`` frames (name order) and its
     # ``loop_candidates`` most similar frames beyond them, instead of the shortlist
     "sequential_window": None,
@@ -381,6 +386,74 @@ def check_tracks(
     return track_ids, sorted(verified)
 
 
+def expansion_pairs(
+    overlap: np.ndarray,
+    candidates: list[tuple[int, int]],
+    min_overlap: float,
+    per_image: int,
+) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, sorted, outside ``candidates`` that share tracks (``overlap`` > 0)
+    but less than ``min_overlap``: each image's ``per_image`` with the largest overlap (ties to
+    the lower index), so that checking them costs at most N x ``per_image`` checks."""
+    n = len(overlap)
+    sym = np.maximum(overlap, overlap.T).astype(np.float64)
+    open_ = (sym > 0) & (sym < min_overlap)
+    np.fill_diagonal(open_, False)
+    for i, j in candidates:
+        open_[i, j] = open_[j, i] = False
+    pairs = set()
+    for i in range(n):
+        cols = np.flatnonzero(open_[i])
+        if len(cols):
+            best = cols[np.lexsort((cols, -sym[i, cols]))[:per_image]]
+            pairs.update((min(i, int(j)), max(i, int(j))) for j in best)
+    return sorted(pairs)
+
+
+def overlap_and_pairs(
+    features_path: Path,
+    names: list[str],
+    conf: dict | None = None,
+    executor=None,
+    candidates: list[tuple[int, int]] | None = None,
+) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """:func:`estimate_overlap` and the pairs beyond the candidates that it verified: with a
+    shortlist (not every pair a candidate, not video frames), the pairs that share tracks but
+    stay under ``min_overlap`` (:func:`expansion_pairs`, up to ``expand`` per image) are
+    checked too, and those that pass join the tracks and the pairs to match."""
+    conf = _conf(conf)
+    features_path = Path(features_path)
+    n = len(names)
+    if n < 2:
+        return np.eye(n, dtype=np.float32), []
+    if candidates is None:
+        candidates = candidate_pairs(features_path, names, conf)
+    feats = [_check_features(features_path, name, conf["num_check_features"]) for name in names]
+    checks = check_pairs(feats, candidates, conf, executor)
+    verified = {
+        p: m for p, m in zip(candidates, checks, strict=True) if len(m) >= conf["min_inliers"]
+    }
+    track_ids = build_tracks([len(f["keypoints"]) for f in feats], verified)
+    overlap = track_covisibility(track_ids)
+    added: list[tuple[int, int]] = []
+    every = len(candidates) >= n * (n - 1) // 2
+    if conf["expand"] > 0 and not every and conf["sequential_window"] is None:
+        extra = expansion_pairs(overlap, candidates, conf["min_overlap"], conf["expand"])
+        more = check_pairs(feats, extra, conf, executor)
+        found = {p: m for p, m in zip(extra, more, strict=True) if len(m) >= conf["min_inliers"]}
+        if found:
+            verified.update(found)
+            added = sorted(found)
+            track_ids = build_tracks([len(f["keypoints"]) for f in feats], verified)
+            overlap = track_covisibility(track_ids)
+    if not conf["third_views"]:
+        keep = np.eye(n, dtype=bool)
+        for i, j in verified:
+            keep[i, j] = keep[j, i] = True
+        overlap[~keep] = 0
+    return overlap, added
+
+
 def estimate_overlap(
     features_path: Path,
     names: list[str],
@@ -390,23 +463,9 @@ def estimate_overlap(
 ) -> np.ndarray:
     """(N, N) float32 in [0, 1]: the share of tracks two images have in common (see the module
     docstring). Symmetric, diagonal 1. The geometric checks (of ``candidates``, default
-    :func:`candidate_pairs`) run on ``executor`` (default: this process)."""
-    conf = _conf(conf)
-    features_path = Path(features_path)
-    n = len(names)
-    if n < 2:
-        return np.eye(n, dtype=np.float32)
-    if candidates is None:
-        candidates = candidate_pairs(features_path, names, conf)
-    feats = [_check_features(features_path, name, conf["num_check_features"]) for name in names]
-    track_ids, verified = check_tracks(feats, candidates, conf, executor)
-    overlap = track_covisibility(track_ids)
-    if not conf["third_views"]:
-        keep = np.eye(n, dtype=bool)
-        for i, j in verified:
-            keep[i, j] = keep[j, i] = True
-        overlap[~keep] = 0
-    return overlap
+    :func:`candidate_pairs`, and of :func:`overlap_and_pairs`' expansion) run on ``executor``
+    (default: this process)."""
+    return overlap_and_pairs(features_path, names, conf, executor, candidates)[0]
 
 
 def pairs_from_overlap(
@@ -548,7 +607,8 @@ def run(
     paths["stamp"].unlink(missing_ok=True)  # written last: a run cut short is redone
     if given is None:
         candidates = candidate_pairs(features_path, names, conf)
-        overlap = estimate_overlap(features_path, names, conf, executor, candidates)
+        overlap, added = overlap_and_pairs(features_path, names, conf, executor, candidates)
+        candidates = sorted(set(candidates) | set(added))
     else:
         n = len(names)
         small = n <= conf["exhaustive_below"]

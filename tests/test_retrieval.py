@@ -57,6 +57,25 @@ def test_sequential_pairs_window_and_loop_closures():
         retrieval.sequential_pairs(8, 0)
 
 
+def test_expansion_pairs_take_each_images_strongest_weak_links():
+    O = np.array(
+        [
+            [1.0, 0.5, 0.05, 0.02, 0.0],
+            [0.5, 1.0, 0.08, 0.0, 0.03],
+            [0.05, 0.08, 1.0, 0.3, 0.0],
+            [0.02, 0.0, 0.3, 1.0, 0.0],
+            [0.0, 0.03, 0.0, 0.0, 1.0],
+        ]
+    )
+    candidates = [(0, 1), (2, 3)]
+    # shared tracks under 0.1, not candidates: 0-2, 0-3, 1-2, 1-4
+    assert retrieval.expansion_pairs(O, candidates, 0.1, 9) == [(0, 2), (0, 3), (1, 2), (1, 4)]
+    # one a image: 0 -> 2, 1 -> 2, 2 -> 1, 3 -> 0, 4 -> 1
+    assert retrieval.expansion_pairs(O, candidates, 0.1, 1) == [(0, 2), (0, 3), (1, 2), (1, 4)]
+    assert retrieval.expansion_pairs(O, [(0, 2), (1, 2)], 0.1, 1) == [(0, 3), (1, 4)]
+    assert retrieval.expansion_pairs(O, candidates, 0.04, 9) == [(0, 3), (1, 4)]
+
+
 def test_shortlist_grows_linearly():
     rng = np.random.default_rng(0)
     k = 10
@@ -245,11 +264,14 @@ def test_estimate_is_deterministic(occluded_scene, request):
     names = names[:12]
     conf = {"exhaustive_below": 0, "top_k": 3, "seed": 3, "third_views": False}
     conf["kmeans_samples"] = 6000  # faster; the shortlist test runs the default
-    a = retrieval.estimate_overlap(features, names, conf)
+    a, added = retrieval.overlap_and_pairs(features, names, conf)
     np.testing.assert_array_equal(a, retrieval.estimate_overlap(features, names, conf))
-    checked = set(retrieval.candidate_pairs(features, names, conf))
-    assert len(checked) < 12 * 11 // 2
-    # without third views, pairs that are not shortlisted are 0
+    shortlisted = set(retrieval.candidate_pairs(features, names, conf))
+    assert len(shortlisted) < 12 * 11 // 2
+    # the expansion checked pairs sharing tracks beyond the shortlist; some passed
+    assert added and not set(added) & shortlisted
+    checked = shortlisted | set(added)
+    # without third views, pairs that were not checked are 0
     for i, j in np.argwhere(a > 0):
         assert i == j or (min(i, j), max(i, j)) in checked
     # neighbours in the camera sequence see most of each other: retrieval finds them
