@@ -34,7 +34,7 @@ from groupmatch.retrieval import (
     _conf,
     candidate_pairs,
     check_tracks,
-    estimate_overlap,
+    overlap_and_pairs,
     pairs_to_match,
 )
 from groupmatch.synthetic import synthesize
@@ -76,6 +76,7 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=["easy"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[7])
     parser.add_argument("--min-truth", type=float, default=0.3)
+    parser.add_argument("--expand", nargs="+", type=int, default=[20], help="expand settings")
     parser.add_argument("--max-keypoints", type=int, default=512)
     parser.add_argument("--size", nargs=2, type=int, default=[320, 240])
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench_pairs")
@@ -83,10 +84,10 @@ def main() -> None:
     args = parser.parse_args()
 
     print(
-        "| scene | top_k | pairs / image | recall, co-visible >= "
+        "| scene | top_k | expand | pairs / image | recall, co-visible >= "
         f"{args.min_truth:g} | recall, verified by all pairs | overlap s |"
     )
-    print("|" + "---|" * 6)
+    print("|" + "---|" * 7)
     rows = []
     for preset in args.presets:
         for n in args.images:
@@ -99,12 +100,13 @@ def main() -> None:
                 iu = zip(*np.triu_indices(len(names), 1), strict=True)
                 covisible = {(int(i), int(j)) for i, j in iu if truth[i, j] >= args.min_truth}
                 verified = verified_pairs(features, names)
-                for k in args.top_k:
-                    conf = {"top_k": k}
+                for k, expand in [(k, e) for k in args.top_k for e in args.expand]:
+                    conf = {"top_k": k, "expand": expand}
                     start = time.perf_counter()
                     candidates = candidate_pairs(features, names, conf)
-                    estimate = estimate_overlap(features, names, conf, candidates=candidates)
-                    found = pairs_to_match(estimate, names, candidates, _conf(conf)["min_overlap"])
+                    estimate, added = overlap_and_pairs(features, names, conf, None, candidates)
+                    checked = sorted(set(candidates) | set(added))  # as retrieval.run
+                    found = pairs_to_match(estimate, names, checked, _conf(conf)["min_overlap"])
                     seconds = time.perf_counter() - start
                     index = {name: i for i, name in enumerate(names)}
                     pairs = {tuple(sorted((index[a], index[b]))) for a, b in found}
@@ -112,6 +114,7 @@ def main() -> None:
                         "scene": out.name,
                         "images": len(names),
                         "top_k": k,
+                        "expand": expand,
                         "pairs": len(pairs),
                         "pairs_per_image": len(pairs) / len(names),
                         "covisible": len(covisible),
@@ -122,7 +125,7 @@ def main() -> None:
                     }
                     rows.append(row)
                     print(
-                        f"| {out.name} | {k} | {row['pairs_per_image']:.1f} "
+                        f"| {out.name} | {k} | {expand} | {row['pairs_per_image']:.1f} "
                         f"| {row['recall_covisible']:.3f} ({len(covisible)}) "
                         f"| {row['recall_verified']:.3f} ({len(verified)}) | {seconds:.1f} |",
                         flush=True,
