@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 from click.testing import CliRunner
+
 from groupmatch_cli.main import main
 
 

@@ -12,7 +12,6 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from groupmatch_cli.tools import export as export_cmd
 
 from groupmatch.errors import GroupmatchError
 from groupmatch.export import (
@@ -23,6 +22,7 @@ from groupmatch.export import (
     read_ply,
     write_ply,
 )
+from groupmatch_cli.tools import export as export_cmd
 
 W, H = 64, 48
 CAMERAS = {

@@ -11,9 +11,9 @@ the default into their help text, ``[default: ...]``.
 import click
 import pytest
 from click.testing import CliRunner
-from groupmatch_cli.main import main
 
 from groupmatch.config import DEFAULT_MAX_KEYPOINTS, Config
+from groupmatch_cli.main import main
 
 
 def _commands(command, path=()):

@@ -192,9 +192,8 @@ def test_sigterm_landing_in_a_callback_is_not_lost():
     # lands there once let a whole run go on to the end
     import weakref
 
-    from groupmatch_cli.common import sigterm_as_interrupt
-
     from groupmatch.errors import Terminated
+    from groupmatch_cli.common import sigterm_as_interrupt
 
     class Thing:
         pass

@@ -217,6 +217,7 @@ def test_an_older_out_without_stage_records_resumes(eight_images, tmp_path):
 
 def test_single_stage_commands_keep_out_consistent(eight_images, tmp_path):
     from click.testing import CliRunner
+
     from groupmatch_cli.main import main
 
     def cli(*args):

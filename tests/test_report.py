@@ -15,10 +15,10 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from groupmatch_cli.tools import report as report_cmd
 
 from groupmatch.errors import GroupmatchError
 from groupmatch.report import report_pairs, write_report
+from groupmatch_cli.tools import report as report_cmd
 
 CHROMIUM = next((p for p in map(shutil.which, ("chromium", "chromium-browser")) if p), None)
 CHROMIUM_FLAGS = [

@@ -13,13 +13,13 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from groupmatch_cli.tools import viz as viz_cmd
 
 from groupmatch import viz
 from groupmatch.errors import GroupmatchError
 from groupmatch.grouping import group_images, read_names, validate_overlap, write_groups
 from groupmatch.io import read_features, read_matches
 from groupmatch.tracks import build_tracks, group_key, write_tracks
+from groupmatch_cli.tools import viz as viz_cmd
 
 
 @pytest.fixture(scope="module")
