@@ -13,10 +13,10 @@ import sys
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from groupmatch_cli.main import main
 
 import groupmatch
 from groupmatch.io import LOCK, output_lock, pair_contexts, read_matches
+from groupmatch_cli.main import main
 
 pytestmark = pytest.mark.slow
 
@@ -204,7 +204,18 @@ def test_photos_removed_replaced_added_between_runs(six_images, tmp_path, monkey
     assert result.exit_code == 0 and "since the last run" not in result.output
 
 
-def test_photos_removed_and_replaced_in_a_groupwise_run(tmp_path):
+def _same_matches(out, fresh) -> None:
+    """Every pair of a fresh run's matches.h5 is in ``out``'s, matched in the same context to
+    the same matches."""
+    rerun, first = pair_contexts(out / "matches.h5"), pair_contexts(fresh / "matches.h5")
+    assert all(rerun[k] == c for k, c in first.items())
+    for key in first:
+        a, b = key.split("/")
+        m_rerun, m_fresh = (read_matches(d / "matches.h5", a, b)[0] for d in (out, fresh))
+        assert np.array_equal(m_rerun, m_fresh), key
+
+
+def test_photos_removed_replaced_and_added_in_a_groupwise_run(tmp_path):
     """CoMatcher (the default): groups without a changed photo keep their tracks, and their
     passes against unchanged targets are not run again; the model is a fresh run's."""
     import cv2
@@ -215,7 +226,7 @@ def test_photos_removed_and_replaced_in_a_groupwise_run(tmp_path):
     first, _ = _run(photos, tmp_path / "out", settings)
     assert first["groups"] == 3 and first["groups_connected"] == 3
     assert first["passes_run"] == first["passes"] > 6
-    (photos / "011.png").unlink()
+    shutil.move(photos / "011.png", tmp_path / "011.png")
     blurred = cv2.GaussianBlur(cv2.imread(str(photos / "009.png")), (0, 0), 1.0)
     cv2.imwrite(str(photos / "009.png"), blurred)  # in the group of 011
     result = cli("reconstruct", photos, tmp_path / "out", "--max-keypoints", 256)
@@ -228,14 +239,15 @@ def test_photos_removed_and_replaced_in_a_groupwise_run(tmp_path):
     # passes against each other
     assert summary["groups_connected"] == 1 and same["groups_connected"] == 3
     assert summary["passes"] == same["passes"] and summary["passes_run"] < summary["passes"]
-    # every pair was matched as a fresh run matches it (kept or not)
-    rerun, fresh = (pair_contexts(d / "matches.h5") for d in (tmp_path / "out", tmp_path / "fresh"))
-    assert all(rerun[k] == c for k, c in fresh.items())
-    for key in fresh:
-        a, b = key.split("/")
-        m_rerun, m_fresh = (
-            read_matches(d / "matches.h5", a, b)[0] for d in (tmp_path / "out", tmp_path / "fresh")
-        )
-        assert np.array_equal(m_rerun, m_fresh), key
+    _same_matches(tmp_path / "out", tmp_path / "fresh")  # kept or not, as a fresh run
     assert summary["registered"] == same["registered"] == 11
+    assert abs(summary["num_points3D"] - same["num_points3D"]) <= 0.01 * same["num_points3D"]
+    # added back: its group is connected again, and the model is a fresh run's
+    shutil.move(tmp_path / "011.png", photos / "011.png")
+    summary, _ = _run(photos, tmp_path / "out", settings)
+    assert summary["changes"] == {"removed": [], "replaced": [], "added": ["011.png"]}
+    same, _ = _run(photos, tmp_path / "fresh_added", settings)
+    assert summary["groups_connected"] < same["groups_connected"] == summary["groups"]
+    _same_matches(tmp_path / "out", tmp_path / "fresh_added")
+    assert summary["registered"] == same["registered"] == 12
     assert abs(summary["num_points3D"] - same["num_points3D"]) <= 0.01 * same["num_points3D"]
