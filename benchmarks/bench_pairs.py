@@ -61,7 +61,7 @@ def pair_recall(pairs: set[tuple[int, int]], reference: set[tuple[int, int]]) ->
     return len(pairs & reference) / len(reference) if reference else float("nan")
 
 
-def verified_pairs(features: Path, names: list[str]) -> set[tuple[int, int]]:
+def verified_by_checking_all(features: Path, names: list[str]) -> set[tuple[int, int]]:
     """The pairs the overlap stage's geometric check verifies when it checks every pair."""
     conf = _conf({})
     feats = [_check_features(features, n, conf["num_check_features"]) for n in names]
@@ -99,7 +99,7 @@ def main() -> None:
                 truth = np.load(out / "gt" / "covisibility.npy")
                 iu = zip(*np.triu_indices(len(names), 1), strict=True)
                 covisible = {(int(i), int(j)) for i, j in iu if truth[i, j] >= args.min_truth}
-                verified = verified_pairs(features, names)
+                verified = verified_by_checking_all(features, names)
                 for k, expand in [(k, e) for k in args.top_k for e in args.expand]:
                     conf = {"top_k": k, "expand": expand}
                     start = time.perf_counter()

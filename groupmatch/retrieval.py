@@ -379,11 +379,18 @@ def check_tracks(
 ) -> tuple[list[np.ndarray], list[tuple[int, int]]]:
     """Tracks of the check features (per image (n_i,) int64, -1 for none) from the inliers of
     the pairs that pass the check, and those pairs."""
-    conf = _conf(conf)
-    checks = check_pairs(feats, pairs, conf, executor)
-    verified = {p: m for p, m in zip(pairs, checks, strict=True) if len(m) >= conf["min_inliers"]}
+    verified = verified_pairs(feats, pairs, conf, executor)
     track_ids = build_tracks([len(f["keypoints"]) for f in feats], verified)
     return track_ids, sorted(verified)
+
+
+def verified_pairs(
+    feats: list[dict], pairs: list[tuple[int, int]], conf: dict, executor=None
+) -> dict[tuple[int, int], np.ndarray]:
+    """The pairs that pass the check (``min_inliers`` inliers or more), with their inliers."""
+    conf = _conf(conf)
+    checks = check_pairs(feats, pairs, conf, executor)
+    return {p: m for p, m in zip(pairs, checks, strict=True) if len(m) >= conf["min_inliers"]}
 
 
 def expansion_pairs(
@@ -429,18 +436,14 @@ def overlap_and_pairs(
     if candidates is None:
         candidates = candidate_pairs(features_path, names, conf)
     feats = [_check_features(features_path, name, conf["num_check_features"]) for name in names]
-    checks = check_pairs(feats, candidates, conf, executor)
-    verified = {
-        p: m for p, m in zip(candidates, checks, strict=True) if len(m) >= conf["min_inliers"]
-    }
+    verified = verified_pairs(feats, candidates, conf, executor)
     track_ids = build_tracks([len(f["keypoints"]) for f in feats], verified)
     overlap = track_covisibility(track_ids)
     added: list[tuple[int, int]] = []
     every = len(candidates) >= n * (n - 1) // 2
     if conf["expand"] > 0 and not every and conf["sequential_window"] is None:
         extra = expansion_pairs(overlap, candidates, conf["min_overlap"], conf["expand"])
-        more = check_pairs(feats, extra, conf, executor)
-        found = {p: m for p, m in zip(extra, more, strict=True) if len(m) >= conf["min_inliers"]}
+        found = verified_pairs(feats, extra, conf, executor)
         if found:
             verified.update(found)
             added = sorted(found)
