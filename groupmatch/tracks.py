@@ -287,13 +287,17 @@ def write_tracks(
             _write_group(fd, group_name, member_names, track_ids)
 
 
+def _members(grp: h5py.Group) -> list[str]:
+    return [n.decode() if isinstance(n, bytes) else str(n) for n in grp.attrs["members"]]
+
+
 def read_tracks(path: Path | str, group_name: str) -> tuple[list[str], list[np.ndarray]]:
     """One image group's (member names, per-member int64 track ids)."""
     with h5py.File(path, "r") as fd:
         if group_name not in fd:
             raise KeyError(f"image group {group_name!r} is not in {path}")
         grp = fd[group_name]
-        names = [n.decode() if isinstance(n, bytes) else str(n) for n in grp.attrs["members"]]
+        names = _members(grp)
         track_ids = [grp["track_ids"][str(k)][()].astype(np.int64) for k in range(len(names))]
     return names, track_ids
 
@@ -313,21 +317,13 @@ def track_group_members(path: Path | str) -> dict[str, list[str]]:
     if not path.exists():
         return {}
     with h5py.File(path, "r") as fd:
-        return {
-            key: [n.decode() if isinstance(n, bytes) else str(n) for n in fd[key].attrs["members"]]
-            for key in fd.keys()
-            if "track_ids" in fd[key]
-        }
-
-
-def _read_all_tracks(path: Path) -> dict[str, tuple[list[str], list[np.ndarray]]]:
-    return {key: read_tracks(path, key) for key in list_track_groups(path)}
+        return {key: _members(fd[key]) for key in fd.keys() if "track_ids" in fd[key]}
 
 
 def prune_tracks(path: Path | str, names: set[str] | Sequence[str]) -> int:
     """Delete from a tracks file every group with a member in ``names``; returns how many."""
-    path, names = Path(path), set(names)
-    gone = [k for k, (members, _) in _read_all_tracks(path).items() if names & set(members)]
+    names = set(names)
+    gone = [k for k, members in track_group_members(path).items() if names & set(members)]
     if gone:
         with atomic_h5(path) as fd:
             for key in gone:
@@ -339,21 +335,18 @@ def renumber_tracks(path: Path | str, groups: Sequence[Sequence[str]]) -> int:
     """Keep the stored tracks of every group of ``groups`` (same members, same order) that a
     tracks file holds under any key, moved to that group's key; drop the rest. After the
     photos changed, groups that did not change keep their tracks. Returns how many were kept."""
-    path = Path(path)
-    stored = _read_all_tracks(path)
+    stored = track_group_members(path)
     if not stored:
         return 0
-    by_members = {tuple(members): ids for members, ids in stored.values()}
-    keep = {
-        group_key(k): (list(g), by_members[tuple(g)])
-        for k, g in enumerate(groups)
-        if tuple(g) in by_members
-    }
-    if set(keep) == set(stored) and all(stored[k][0] == g for k, (g, _) in keep.items()):
-        return len(keep)  # nothing moves
+    key_of = {tuple(members): key for key, members in stored.items()}
+    # new key -> old key of every group kept
+    moves = {group_key(k): key_of[tuple(g)] for k, g in enumerate(groups) if tuple(g) in key_of}
+    if set(moves) == set(stored) and all(new == old for new, old in moves.items()):
+        return len(moves)  # nothing moves
+    kept = {new: read_tracks(path, old) for new, old in moves.items()}
     with atomic_h5(path) as fd:
         for key in list(fd.keys()):
             del fd[key]
-        for key, (members, ids) in keep.items():
+        for key, (members, ids) in kept.items():
             _write_group(fd, key, members, ids)
-    return len(keep)
+    return len(kept)
