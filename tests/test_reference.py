@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pycolmap
 import pytest
+import torch
 
 from groupmatch.features import extract
 from groupmatch.io import read_features
@@ -202,6 +203,7 @@ def test_real_source_builds_groups_in_the_record_layout(labelled_scene, tmp_path
     (path,) = build_split(conf, "train", progress=False)
     scene = load_scene(path)
     assert scene["kind"] == "real" and scene["groups"]
+    assert not (cache / "s" / "groups.partial.pt").exists()  # removed once the cache is saved
     assert [c["model"] for c in scene["cameras"]] == ["PINHOLE"] * 8
     ref = read_reference(cache / "s" / "reference.h5")
     O = reference_covisibility(ref)
@@ -263,3 +265,38 @@ def test_inference_tracks_match_each_source_pair_once(monkeypatch):
     assert all((x >= 0).sum() > 30 for x in first)  # pure translations: verified, tracked
     fresh = inference_tracks(feats, cams)([1, 2, 3])
     assert all(np.array_equal(a, b) for a, b in zip(again, fresh, strict=True))
+
+
+def test_label_groups_resume_after_an_interruption(tmp_path):
+    """A labelling run killed part-way goes on from its last kept group, with the records an
+    uninterrupted run gives; other groups or settings start over."""
+    from groupmatch.training.real import label_groups
+
+    groups = [(t, [t + 1, t + 2]) for t in range(7)]
+    calls = []
+
+    def label(t, s):
+        calls.append(t)
+        if len(calls) == 6 and stop:
+            raise KeyboardInterrupt
+        return {"target": t, "labels0": [torch.full((3,), t + s[0])]}
+
+    partial, settings = tmp_path / "groups.partial.pt", {"match_px": 3.0, "features": {"a": None}}
+    stop = True
+    with pytest.raises(KeyboardInterrupt):
+        label_groups(groups, label, partial, settings, every=2)
+    assert partial.is_file() and calls == [0, 1, 2, 3, 4, 5]
+    stop, calls[:] = False, []
+    resumed = label_groups(groups, label, partial, settings, every=2)
+    assert calls == [4, 5, 6]  # groups 0-3 were kept, 4 was lost with the interruption
+    calls[:] = []
+    fresh = label_groups(groups, label, tmp_path / "none.pt", settings, every=2)
+    assert [r["target"] for r in resumed] == list(range(7))
+    pairs = zip(resumed, fresh, strict=True)
+    assert all(torch.equal(a["labels0"][0], b["labels0"][0]) for a, b in pairs)
+    calls[:] = []
+    label_groups(groups, label, partial, {**settings, "match_px": 2.0}, every=2)
+    assert calls == list(range(7))  # other settings: not resumed
+    calls[:] = []
+    label_groups(groups[:6] + [(9, [1, 2])], label, partial, settings, every=2)
+    assert calls == [0, 1, 2, 3, 4, 5, 9]  # other groups: not resumed

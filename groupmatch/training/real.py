@@ -60,6 +60,12 @@ from .records import (
 )
 
 UNKNOWN, UNMATCHED = -2, -1
+PARTIAL = "groups.partial.pt"  # the groups labelled so far (label_groups)
+# the data.real settings a label depends on (a partial cache of other settings is not resumed)
+LABEL_SETTINGS = (
+    "features", "depth_px", "match_px", "unmatched_px", "depth_margin", "segment_samples",
+    "max_stretch",
+)  # fmt: skip
 
 default_real = {
     "datasets": "../shared/datasets/real",  # beside the project root
@@ -364,11 +370,14 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
     )
     groups = cap_groups(groups, rconf["max_groups"], rng)
     source_tracks = inference_tracks(feats, sub["cameras"])
-    out_groups = []
-    for k, (t, s) in enumerate(groups):
-        out_groups.append(label_group(feats, t, s, labels, source_tracks))
-        if progress and (k + 1) % 20 == 0:
-            print(f"[real {scene}] {k + 1}/{len(groups)} groups", flush=True)
+    settings = {k: rconf[k] for k in LABEL_SETTINGS} | {"epipolar": epipolar}
+    out_groups = label_groups(
+        groups,
+        lambda t, s: label_group(feats, t, s, labels, source_tracks),
+        out / PARTIAL,
+        settings,
+        progress=f"[real {scene}]" if progress else None,
+    )
     data = {
         "kind": "real",
         "scene": scene,
@@ -379,7 +388,32 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
         "features": [feature_record(f) for f in feats],
         "groups": out_groups,
     }
-    return save_atomic(data, cache)
+    save_atomic(data, cache)
+    (out / PARTIAL).unlink(missing_ok=True)
+    return cache
+
+
+def label_groups(
+    groups: list, label, partial: Path, settings: dict, every: int = 10, progress: str | None = None
+) -> list[dict]:
+    """``label(target, sources)`` of each group, in order. Every ``every`` groups the records so
+    far are kept in ``partial``; a run that finds it, written for the same groups and label
+    ``settings``, goes on after them (a label cache of a large scene takes most of an hour, and
+    background runs die when a session ends). The caller removes ``partial`` once the records
+    are saved."""
+    key = {"groups": [[int(t), [int(x) for x in s]] for t, s in groups], "settings": settings}
+    done = []
+    if partial.is_file():
+        saved = torch.load(partial, weights_only=True)
+        if saved.get("key") == key:
+            done = saved["records"]
+    for k in range(len(done), len(groups)):
+        done.append(label(*groups[k]))
+        if (k + 1) % every == 0 and k + 1 < len(groups):
+            save_atomic({"key": key, "records": done}, partial)
+            if progress:
+                print(f"{progress} {k + 1}/{len(groups)} groups", flush=True)
+    return done
 
 
 def cap_groups(groups: list, max_groups: int | None, rng: np.random.Generator) -> list:
@@ -424,6 +458,7 @@ __all__ = [
     "default_real",
     "epipolar_far",
     "keypoint_points",
+    "label_groups",
     "scene_seed",
     "scene_views",
     "sparse_labels",
