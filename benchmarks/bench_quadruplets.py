@@ -8,6 +8,12 @@ Two splits, so that CoMatcher's defaults are chosen on data the evaluation does 
   DISK at 1024 px); even RANSAC seeds (0, 2, 4, ...).
 - ``tune``: the same presets rendered with seed 1 (other scenes) and templeRing (four consecutive
   images); odd RANSAC seeds (1, 3, 5, ...).
+- ``real-val``: the real validation scenes of the training issue, kangaroo and milk
+  (``../shared/datasets/real``, never trained on; a tuning split as well: odd seeds). Cameras are
+  the ground truth of ``out/real/<scene>/reference.h5`` (``benchmarks/build_real_reference.py``),
+  distortion included; quadruplets are drawn as the training groups are (``records.pick_groups``:
+  each source's co-visibility with the target, from the reference points, in [0.1, 0.7]; wide
+  baselines included), evenly over the targets; DISK at the stored resolution.
 
 Per quadruplet: DISK features (1024 points), intra-group tracks among the three sources from
 ``connecting.connect_group`` with the pipeline's LightGlue matcher and the true cameras, then the
@@ -41,6 +47,8 @@ defaults), e.g. for a theta sweep. Features, tracks and LightGlue's matches are 
     .venv/bin/python benchmarks/bench_quadruplets.py --split eval --threads 1
     .venv/bin/python benchmarks/bench_quadruplets.py --split tune --comatcher '{}' \\
         '{"theta": [0.3, 0.7]}' '{"confident_mates": true}'
+    .venv/bin/python benchmarks/bench_quadruplets.py --split real-val --comatcher \
+        '{"mv_weights": "groupmatch/weights/comatcher_disk.pt", "correlation": false}'
 """
 
 from __future__ import annotations
@@ -63,13 +71,17 @@ from groupmatch.images import read_image
 from groupmatch.matching import LightGlueMatcher
 from groupmatch.models.comatcher import CoMatcher, group_inputs
 from groupmatch.models.lightglue import LightGlue, match_pair
+from groupmatch.reference import REFERENCE, normalized, read_reference, reference_covisibility
 from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints
 from groupmatch.tracks import track_links
+from groupmatch.training.records import pick_groups
 
 ROOT = Path(__file__).resolve().parents[1]
 DATASETS = ROOT.parent / "shared" / "datasets"
-# set name -> (synthetic preset, scene seed) or None for a shared real scene
+REAL = ROOT / "out" / "real"  # build_real_reference.py's caches
+# set name -> (synthetic preset, scene seed), None for a shared real scene, or "real" for a
+# scene of the real photo sets with a reference
 SPLITS = {
     "eval": {
         "synth-occluded": ("occluded", 0),
@@ -82,13 +94,20 @@ SPLITS = {
         "synth-repetitive-seed1": ("repetitive", 1),
         "templeRing": None,
     },
+    "real-val": {"kangaroo": "real", "milk": "real"},
 }
-FIRST_RANSAC_SEED = {"eval": 0, "tune": 1}  # seeds step by 2: the splits never share one
+FIRST_RANSAC_SEED = {
+    "eval": 0,
+    "tune": 1,
+    "real-val": 1,
+}  # seeds step by 2: the splits never share one
 NO_ADAPT = {"depth_confidence": -1, "width_confidence": -1}
 DEFAULT_VARIANTS = ['{"depth_confidence": -1, "width_confidence": -1}', "{}"]
 
 
 def camera(g: dict) -> pycolmap.Camera:
+    if "camera" in g:  # a real scene's own camera, distortion included
+        return g["camera"]
     K = g["K"]
     cam = pycolmap.Camera(
         model="PINHOLE",
@@ -146,6 +165,8 @@ def correct_matches(
         )
         return visible & (np.linalg.norm(proj - x1, axis=1) < px)
     F = fundamental(g0, g1)
+    if "camera" in g0:  # the epipolar test holds on undistorted pixels
+        x0, x1 = undistorted(g0, x0), undistorted(g1, x1)
     h0 = np.concatenate([x0, np.ones((len(x0), 1))], 1)
     h1 = np.concatenate([x1, np.ones((len(x1), 1))], 1)
     l1, l0 = h0 @ F.T, h1 @ F
@@ -154,6 +175,37 @@ def correct_matches(
         alg / np.linalg.norm(l1[:, :2], axis=1), alg / np.linalg.norm(l0[:, :2], axis=1)
     )
     return dist < px
+
+
+def undistorted(g: dict, x: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) of an ideal pinhole camera with ``g["K"]``, for a real camera's pixels."""
+    n = normalized(g["camera"], x)
+    return n @ g["K"][:2, :2].T + g["K"][:2, 2]
+
+
+def real_scene(name: str, per_set: int) -> tuple[Path, list[list[int]], list[str], dict]:
+    """Images, quadruplets, names and ground truth (as ``load_ground_truth``'s, plus each
+    image's ``camera``) of a real scene from its reference."""
+    path = REAL / name / REFERENCE
+    if not path.is_file():
+        raise SystemExit(
+            f"{path} does not exist: run benchmarks/build_real_reference.py --config "
+            f"configs/train_comatcher_real.yaml --scenes {name}"
+        )
+    ref = read_reference(path)
+    keep = np.flatnonzero(ref["registered"])
+    O = reference_covisibility(ref)[np.ix_(keep, keep)]
+    groups = pick_groups(O, np.random.default_rng(0), (3, 3), (0.1, 0.7))
+    picked = np.linspace(0, len(groups) - 1, min(per_set, len(groups))).round().astype(int)
+    quads = [[int(keep[t]), *(int(keep[s]) for s in src)] for t, src in (groups[k] for k in picked)]
+    gt = {}
+    for k in keep:
+        cam = ref["cameras"][k]
+        gt[ref["names"][k]] = {
+            "K": cam.calibration_matrix(), "R": ref["R"][k], "t": ref["t"][k], "camera": cam,
+            "width": cam.width, "height": cam.height, "depth": None,
+        }  # fmt: skip
+    return DATASETS / "real" / name, quads, list(ref["names"]), gt
 
 
 def scene_groups(
@@ -259,10 +311,14 @@ def main() -> None:
     rows = []
     start = time.time()
     for set_name in args.sets or list(split):
-        scene, quads, names = scene_groups(set_name, split[set_name], args.work, args.per_set)
+        spec = split[set_name]
+        if spec == "real":
+            scene, quads, names, gt = real_scene(set_name, args.per_set)
+        else:
+            scene, quads, names = scene_groups(set_name, spec, args.work, args.per_set)
+            gt = load_ground_truth(scene)
         cache = Cache(args.cache / set_name)
-        gt = load_ground_truth(scene)
-        resize = None if split[set_name] is not None else 1024
+        resize = 1024 if spec is None else None  # the real photo sets: their stored size
         kp = args.keypoints
         feats: dict[int, dict] = {}
         stats = {k: {"err": [], "correct": 0, "total": 0, "stop": []} for k in methods}
