@@ -3,7 +3,8 @@ two-view geometric verification (pycolmap).
 
 Cameras: ``--camera-model`` with ``--camera-params`` sets one known camera shared by all images
 (kept fixed by the mapper); otherwise each image gets COLMAP's guess from its EXIF focal length
-(or 1.2 x the longest side without EXIF), and images of the same size and EXIF focal share a camera.
+(or 1.2 x the longest side without EXIF), and images of the same size and EXIF focal share a camera,
+or with ``per_image`` (``--camera-mode per-image``) each image has its own.
 """
 
 from __future__ import annotations
@@ -106,9 +107,14 @@ def check_camera(known: KnownCamera, width: int, height: int) -> None:
 
 
 def make_cameras(
-    image_dir: Path, names: list[str], sizes: dict[str, tuple[int, int]], known: KnownCamera | None
+    image_dir: Path,
+    names: list[str],
+    sizes: dict[str, tuple[int, int]],
+    known: KnownCamera | None,
+    per_image: bool = False,
 ) -> tuple[list[pycolmap.Camera], dict[str, int]]:
-    """Cameras and, per image, the index of its camera in that list."""
+    """Cameras and, per image, the index of its camera in that list (``per_image``: one camera
+    per image, each from its own EXIF or size)."""
     if known is not None:
         w, h = sizes[names[0]]
         others = [n for n in names if sizes[n] != (w, h)]
@@ -132,7 +138,7 @@ def make_cameras(
             focal = guess.mean_focal_length() * max(w, h) / max(guess.width, guess.height)
         except Exception:  # unreadable EXIF or format pycolmap does not know
             focal_prior, focal = False, 1.2 * max(w, h)
-        key = (w, h, round(focal, 3), focal_prior)
+        key = name if per_image else (w, h, round(focal, 3), focal_prior)
         if key not in keys:
             cam = pycolmap.Camera(
                 model="SIMPLE_RADIAL", width=w, height=h, params=[focal, w / 2, h / 2, 0.0]
@@ -145,11 +151,15 @@ def make_cameras(
 
 
 def cameras_by_name(
-    image_dir: Path, names: list[str], features_path: Path, known: KnownCamera | None
+    image_dir: Path,
+    names: list[str],
+    features_path: Path,
+    known: KnownCamera | None,
+    per_image: bool = False,
 ) -> dict[str, pycolmap.Camera]:
     """The camera of every image, as :func:`build_database` writes them."""
     sizes = {n: tuple(int(v) for v in read_features(features_path, n)["image_size"]) for n in names}
-    cameras, index = make_cameras(image_dir, names, sizes, known)
+    cameras, index = make_cameras(image_dir, names, sizes, known, per_image)
     return {n: cameras[index[n]] for n in names}
 
 
@@ -205,12 +215,14 @@ def build_database(
     seed: int = 0,
     max_error: float = 4.0,
     num_threads: int | None = None,
+    per_image: bool = False,
 ) -> dict:
     """Write ``database_path`` from scratch (through a temporary file); returns statistics:
-    ``pairs`` matched, ``verified`` pairs with a geometry, ``inliers`` in all."""
+    ``pairs`` matched, ``verified`` pairs with a geometry, ``inliers`` in all. ``per_image``:
+    one camera per image (:func:`make_cameras`)."""
     feats = {n: read_features(features_path, n) for n in names}
     sizes = {n: tuple(int(v) for v in feats[n]["image_size"]) for n in names}
-    cameras, cam_index = make_cameras(image_dir, names, sizes, known_camera)
+    cameras, cam_index = make_cameras(image_dir, names, sizes, known_camera, per_image)
 
     matches = [m for m, _ in read_matches_of_pairs(matches_path, pairs)]
 

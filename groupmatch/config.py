@@ -75,6 +75,9 @@ class MatcherConfig:
 class CameraConfig:
     model: str | None = None
     params: str | None = None
+    # auto: images of one size and EXIF focal share a camera; per_image: one camera each
+    # (internet photos, whose EXIF is often stripped: one size does not mean one camera)
+    mode: str = "auto"
 
 
 @dataclass
@@ -125,6 +128,7 @@ CHOICES = {
     ("grouping", "score_norm"): ("group", "degree"),
     ("matcher", "type"): ("comatcher", "lightglue", "nn"),
     ("mapping", "mapper"): ("incremental", "global"),
+    ("camera", "mode"): ("auto", "per_image"),
     ("device",): ("auto", "cpu", "cuda"),
     ("executor", "type"): ("local", "ray"),
 }
@@ -208,6 +212,11 @@ def validate(config: Config, source: str) -> Config:
     need(0 <= score <= 1, "connecting.min_track_score", "in [0, 1]")
     need(config.verification.max_error > 0, "verification.max_error", "positive")
     need(config.pairs.mode != "file" or bool(config.pairs.file), "pairs.file", "set for mode file")
+    need(
+        config.camera.mode == "auto" or config.camera.model is None,
+        "camera.mode",
+        "auto with a known camera (camera.model sets one camera for every image)",
+    )
     need(config.pairs.window >= 1, "pairs.window", "at least 1 frame")
     need(config.pairs.loop_candidates >= 0, "pairs.loop_candidates", "at least 0")
     threads = config.mapping.num_threads

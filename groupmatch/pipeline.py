@@ -550,7 +550,8 @@ def _run_stages(
         lightglue = make_pairwise_matcher(
             replace(config, matcher=replace(config.matcher, type="lightglue", weights=None))
         )
-        cameras = cameras_by_name(image_dir, names, features_path, known_camera)
+        per_image = config.camera.mode == "per_image"
+        cameras = cameras_by_name(image_dir, names, features_path, known_camera, per_image)
         with stage("connecting"):
             connected = connecting.run(
                 groups,
@@ -627,6 +628,7 @@ def _run_stages(
                 known_camera,
                 seed=config.seed,
                 max_error=config.verification.max_error,
+                per_image=config.camera.mode == "per_image",
             )
             logger.info("verified %d of %s", stats["verified"], plural(stats["pairs"], "pair"))
 

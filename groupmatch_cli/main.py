@@ -137,6 +137,12 @@ RESIZE_HELP = "Longest image side for feature extraction, in pixels."
     "--camera-params",
     help='Its parameters in COLMAP\'s order, e.g. "f,cx,cy" [default: none].',
 )
+@click.option(
+    "--camera-mode",
+    type=click.Choice(["auto", "per-image"]),
+    help="auto: images of one size and EXIF focal length share a camera; per-image: each "
+    "image its own (internet photos) " + config_default("camera.mode"),
+)
 @click.option("--device", type=DEVICES, help=f"{DEVICE_HELP} {config_default('device')}")
 @click.option(
     "--executor",
@@ -182,6 +188,7 @@ def reconstruct(
     weights,
     camera_model,
     camera_params,
+    camera_mode,
     device,
     executor,
     ray_address,
@@ -224,6 +231,7 @@ def reconstruct(
             matcher__weights=weights,
             camera__model=camera_model,
             camera__params=camera_params,
+            camera__mode=None if camera_mode is None else camera_mode.replace("-", "_"),
             device=device,
             executor__type="ray" if ray_address and not executor else executor,
             executor__address=ray_address,

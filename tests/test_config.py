@@ -84,6 +84,10 @@ def test_shipped_presets_load():
         ({"verification": {"max_error": 0}}, "verification.max_error must be positive"),
         ({"mapping": {"num_threads": 0}}, "mapping.num_threads must be -1"),
         ({"executor": {"num_cpus": 0}}, "executor.num_cpus must be at least 1"),
+        (
+            {"camera": {"mode": "per_image", "model": "SIMPLE_PINHOLE", "params": "500,80,60"}},
+            "camera.mode must be auto with a known camera",
+        ),
     ],
 )
 def test_out_of_range_values(overrides, message):

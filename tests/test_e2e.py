@@ -109,6 +109,36 @@ def test_global_mapper(synth_scene, tmp_path):
     assert "global_mapper.cc" in (out / "log.txt").read_text()  # GLOMAP's own log, captured
 
 
+def test_cameras_shared_by_size_and_exif_or_one_per_image(tmp_path):
+    import cv2
+
+    from groupmatch.colmap_db import make_cameras
+
+    sizes = {"a.png": (160, 120), "b.png": (160, 120), "c.png": (120, 160)}
+    for name, (w, h) in sizes.items():
+        cv2.imwrite(str(tmp_path / name), np.zeros((h, w, 3), np.uint8))
+    names = sorted(sizes)
+    cameras, index = make_cameras(tmp_path, names, sizes, None)
+    assert len(cameras) == 2 and index == {"a.png": 0, "b.png": 0, "c.png": 1}
+    cameras, index = make_cameras(tmp_path, names, sizes, None, per_image=True)
+    assert len(cameras) == 3 and sorted(index.values()) == [0, 1, 2]
+    assert [cameras[index[n]].params[0] for n in names] == [192, 192, 192]  # 1.2 x longest side
+
+
+def test_per_image_cameras(synth_scene, tmp_path):
+    """--camera-mode per-image (internet photos): every image its own camera, each refined on its
+    own, where the same photos of one size and no EXIF share one camera by default."""
+    out = tmp_path / "out"
+    args = ["reconstruct", synth_scene / "images", out, "--features", "sift", "--matcher", "nn"]
+    cli(*args, "--camera-mode", "per-image", "--max-keypoints", 1024, "--quiet")
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert len({im.camera_id for im in rec.images.values()}) == rec.num_reg_images() >= 18
+    focals = [rec.cameras[im.camera_id].params[0] for im in rec.images.values()]
+    assert len(set(np.round(focals, 3))) == len(focals)  # refined apart
+    metrics = evaluate(out / "sparse" / "0", synth_scene / "gt")
+    assert metrics["rot_err_median_deg"] < 1.0
+
+
 def test_fountain_with_true_intrinsics(fountain, tmp_path):
     gt = pycolmap.Reconstruction(str(fountain / "gt"))
     cam = next(iter(gt.cameras.values()))
