@@ -1,0 +1,253 @@
+"""Real collections end to end: the default, ``--matcher lightglue`` and COLMAP's SIFT pipeline.
+
+The two real collections of ``../shared/datasets/real`` without usable poses:
+
+- ``south-building``: 128 photos walked around a building with one camera (one size, no EXIF:
+  the pipeline's cameras are estimated and shared, as a user would run it);
+- ``statue-of-liberty``: 135 internet photos from many cameras, all stored at 683x1024 with their
+  EXIF stripped, so every method gives each photo its own camera (``--camera-mode per-image``;
+  COLMAP's ``PER_IMAGE``).
+
+Settings a CPU user would choose: DISK at ``--resize-max 1024 --max-keypoints 1024`` (the photos
+are stored at 1024 px at most). Methods (``--methods``):
+
+- ``default``: ``groupmatch reconstruct`` as shipped (retrieval pairs, groups, CoMatcher);
+- ``lightglue``: ``--matcher lightglue`` on the default's features (copied), hence the same
+  pairs (``pairs.txt`` is checked to be the same);
+- ``colmap``: pycolmap's SIFT extraction (its defaults, 8192 features, at most 1024 px), its
+  matcher on the default's ``pairs.txt`` (the same pair budget) and incremental mapping with the
+  pipeline's mapper options;
+- ``ray``: the default once more from scratch with ``--executor ray`` (a local Ray instance):
+  it must give the same model.
+
+Per run: wall time, pairs and peak resident memory of every stage; registered images, points,
+mean track length, reprojection error and models. Pose accuracy (AUC@5/10/20 of the relative
+poses, rotation error) is against the collection's COLMAP reconstruction from every pair at 8192
+SIFT features (``out/real/<scene>/colmap``, ``benchmarks/build_real_reference.py``): pseudo
+ground truth, as MegaDepth's, which favours COLMAP's own SIFT. That reference run's own cost is
+printed beside it (from its timing file and the memory log ``out/real/<scene>.mem.log``).
+
+Each run's row is kept in ``--work/<scene>/<method>.json``; a rerun prints the kept rows and
+runs only the missing ones (an interrupted ``reconstruct`` resumes where it stopped; its stage
+times add up over the runs that computed them).
+
+    .venv/bin/python benchmarks/bench_collections.py --scenes south-building statue-of-liberty
+    .venv/bin/python benchmarks/bench_collections.py --scenes south-building --methods ray
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import pycolmap
+
+from groupmatch.config import load_config, save_config
+from groupmatch.evaluate import evaluate
+from groupmatch.mapping import mapper_options, model_stats
+from groupmatch.pipeline import reconstruct
+from groupmatch.reference import REFERENCE, read_reference
+from groupmatch.stages import peak_memory_mb, reset_peak_memory
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "datasets" / "real"
+CACHE = ROOT / "out" / "real"  # build_real_reference.py's references
+PER_IMAGE = {"south-building": False, "statue-of-liberty": True}
+METHODS = ("default", "lightglue", "colmap", "ray")
+
+
+def photo_names(scene: str, first: int | None) -> list[str]:
+    names = sorted(p.name for p in (REAL / scene / "images").iterdir() if p.is_file())
+    return names[:first] if first else names
+
+
+def pipeline_config(scene: str, method: str, work: Path, args) -> object:
+    image_list = None
+    if args.first:  # a smoke run on the first photos
+        image_list = work / "images.txt"
+        image_list.write_text("\n".join(photo_names(scene, args.first)) + "\n")
+    return load_config(
+        None,
+        {
+            "features": {"resize_max": args.resize_max, "max_keypoints": args.max_keypoints},
+            "matcher": {"type": "lightglue" if method == "lightglue" else "comatcher"},
+            "camera": {"mode": "per_image" if PER_IMAGE[scene] else "auto"},
+            "executor": {"type": "ray" if method == "ray" else "local"},
+            "image_list": None if image_list is None else str(image_list.resolve()),
+        },
+    )
+
+
+def run_pipeline(scene: str, method: str, work: Path, args) -> dict:
+    out = work / method
+    config = pipeline_config(scene, method, work, args)
+    if method == "lightglue" and not (out / "config.yaml").is_file():
+        # the default's features: an OUT holding them and this run's settings resumes there
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(config, out / "config.yaml")
+        shutil.copyfile(work / "default" / "features.h5", out / "features.h5.tmp")
+        os.replace(out / "features.h5.tmp", out / "features.h5")
+    start = time.perf_counter()
+    summary = reconstruct(REAL / scene / "images", out, config, progress=False)
+    row = {
+        "wall": time.perf_counter() - start,
+        "timings": summary["timings"],
+        "peak_memory_mb": summary["peak_memory_mb"],
+        "pairs": summary["pairs"],
+        "groups": summary.get("groups"),
+        "model": str(out / "sparse" / "0"),
+        "num_models": summary["num_models"],
+    }
+    if method == "lightglue":
+        row["same_pairs"] = _pairs(out) == _pairs(work / "default")
+    return row
+
+
+def _pairs(out: Path) -> set:
+    lines = (out / "pairs.txt").read_text().splitlines()
+    return {tuple(sorted(line.split())) for line in lines if line.strip()}
+
+
+def run_colmap(scene: str, work: Path, args) -> dict:
+    """COLMAP's SIFT pipeline on the default's pairs.txt, each step's time and peak memory."""
+    out = work / "colmap"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    database, images = out / "database.db", REAL / scene / "images"
+    timings, memory = {}, {}
+
+    def step(name, fn):
+        reset_peak_memory()
+        t = time.perf_counter()
+        result = fn()
+        timings[name], memory[name] = round(time.perf_counter() - t, 3), peak_memory_mb()
+        return result
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = args.resize_max
+    mode = pycolmap.CameraMode.PER_IMAGE if PER_IMAGE[scene] else pycolmap.CameraMode.AUTO
+    step(
+        "features",
+        lambda: pycolmap.extract_features(
+            database, images, image_names=photo_names(scene, args.first), camera_mode=mode,
+            extraction_options=extraction, device=pycolmap.Device.cpu,
+        ),
+    )  # fmt: skip
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = work / "default" / "pairs.txt"
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
+    step(
+        "matching",
+        lambda: pycolmap.match_image_pairs(
+            database, pairing_options=pairing, verification_options=verification,
+            device=pycolmap.Device.cpu,
+        ),
+    )  # fmt: skip
+    options = mapper_options(len(photo_names(scene, args.first)), 0)
+    models = step(
+        "mapping", lambda: pycolmap.incremental_mapping(database, images, out / "sparse", options)
+    )
+    best = max(models, key=lambda k: models[k].num_reg_images()) if models else None
+    return {
+        "wall": sum(timings.values()),
+        "timings": timings,
+        "peak_memory_mb": memory,
+        "pairs": len(_pairs(work / "default")),
+        "model": str(out / "sparse" / str(best)) if best is not None else None,
+        "num_models": len(models),
+    }
+
+
+def reference(scene: str) -> tuple[Path | None, dict | None]:
+    """The reference model folder (the largest model of the COLMAP run from every pair) and that
+    run's own cost, when build_real_reference.py made it."""
+    if not (CACHE / scene / REFERENCE).is_file():
+        return None, None
+    stats = read_reference(CACHE / scene / REFERENCE)["stats"]
+    models = [p.parent for p in (CACHE / scene / "colmap" / "sparse").glob("*/images.bin")]
+    best = max(models, key=lambda p: pycolmap.Reconstruction(str(p)).num_reg_images())
+    cost = {"timings": stats["timings"], "num_models": len(stats["models"]), "pairs": "all"}
+    log = CACHE / f"{scene}.mem.log"  # sampled every 10 s by the session's queue script
+    if log.is_file():
+        peaks = [int(ln.split("VmHWM:")[1].split()[0]) for ln in log.read_text().splitlines()
+                 if "VmHWM:" in ln]  # fmt: skip
+        cost["peak_memory_mb"] = round(max(peaks) / 1024, 1) if peaks else None
+    return best, {**cost, **model_stats(pycolmap.Reconstruction(str(best)), stats["images"])}
+
+
+def metrics_of(row: dict, gt: Path | None, total: int) -> dict:
+    """Against the reference ``gt`` (its registered images) when there is one, else the model's
+    own numbers out of the ``total`` photos."""
+    if row.get("model") is None or not Path(row["model"]).is_dir():
+        return model_stats(None, total)
+    if gt is None:
+        return model_stats(pycolmap.Reconstruction(row["model"]), total)
+    return evaluate(row["model"], gt)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenes", nargs="+", default=list(PER_IMAGE), choices=list(PER_IMAGE))
+    parser.add_argument("--methods", nargs="+", default=list(METHODS[:3]), choices=METHODS)
+    parser.add_argument("--resize-max", type=int, default=1024)
+    parser.add_argument("--max-keypoints", type=int, default=1024)
+    parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench_collections")
+    parser.add_argument("--first", type=int, help="a smoke run on the first N photos only")
+    args = parser.parse_args()
+    rows = []
+    for scene in args.scenes:
+        work = args.work / (f"{scene}-first{args.first}" if args.first else scene)
+        work.mkdir(parents=True, exist_ok=True)
+        gt, ref_cost = reference(scene) if not args.first else (None, None)
+        methods = ["default", *(m for m in args.methods if m != "default")]
+        for method in methods:
+            path = work / f"{method}.json"
+            if path.is_file():
+                row = json.loads(path.read_text())
+            else:
+                if method == "colmap":
+                    row = run_colmap(scene, work, args)
+                else:
+                    row = run_pipeline(scene, method, work, args)
+                path.write_text(json.dumps(row, indent=1))
+            if method in args.methods:
+                total = len(photo_names(scene, args.first))
+                rows.append((scene, method, row, metrics_of(row, gt, total)))
+        if ref_cost:
+            rows.append((scene, "COLMAP, every pair (the reference)", ref_cost, ref_cost))
+    print(
+        f"\nDISK {args.max_keypoints} at --resize-max {args.resize_max}; AUC and rotation error "
+        "against the COLMAP reference from every pair (pseudo ground truth)"
+    )
+    print(
+        "| scene | method | registered | points | track length | reproj. (px) | models "
+        "| pairs | AUC@5 | AUC@10 | AUC@20 | rot. err. median (deg) | time per stage (s) "
+        "| peak memory per stage (MB) | wall (s) |"
+    )
+    print("|" + "---|" * 15)
+    for scene, method, row, m in rows:
+        times = ", ".join(f"{k} {v:.0f}" for k, v in row.get("timings", {}).items() if v)
+        mem = row.get("peak_memory_mb")
+        mem = ", ".join(f"{k} {v:.0f}" for k, v in mem.items() if v) if isinstance(mem, dict) \
+            else (f"{mem:.0f} (all steps)" if mem else "-")  # fmt: skip
+        auc = [f"{m[k]:.1f}" if k in m else "-" for k in ("auc5", "auc10", "auc20")]
+        rot = f"{m['rot_err_median_deg']:.2f}" if "rot_err_median_deg" in m else "-"
+        total = m.get("total", "?")
+        print(
+            f"| {scene} | {method} | {m.get('registered', 0)}/{total} "
+            f"| {m.get('num_points3D', 0)} | {m.get('mean_track_length', 0):.2f} "
+            f"| {m.get('mean_reproj_error', 0):.2f} | {row.get('num_models', '-')} "
+            f"| {row.get('pairs', '-')} | {' | '.join(auc)} | {rot} | {times} | {mem} "
+            f"| {row.get('wall', sum(row.get('timings', {}).values())):.0f} |"
+        )
+        if row.get("same_pairs") is False:
+            print(f"  (!) {scene} {method}: pairs.txt differs from the default's")
+
+
+if __name__ == "__main__":
+    main()
