@@ -719,6 +719,26 @@ def test_skip_confident_pairs_leaves_those_pairs_to_lightglue(group, width):
     assert torch.equal(left["stops"], bare["stops"])
 
 
+def test_target_cross_off_equals_its_gates_at_zero(group):
+    """target_cross False: the shipped file's Source Cross runs, its Target Cross does not (the
+    same outputs as that file with the Target Cross gates zeroed), and the outputs change."""
+    from groupmatch.models.weights import shipped_weight_path
+
+    conf = {"mv_weights": shipped_weight_path("comatcher_disk.pt"), "correlation": False}
+    data = group_inputs(group["target"], group["sources"], group["tracks"])
+    full = run(CoMatcher(conf).eval(), data)
+    off = run(CoMatcher({**conf, "target_cross": False}).eval(), data)
+    zeroed = CoMatcher(conf).eval()
+    with torch.no_grad():
+        for block in zeroed.target_cross:
+            block.gate.zero_()
+    assert any(b.gate.any() for b in zeroed.source_cross)
+    zeroed = run(zeroed, data)
+    for key in OUT_KEYS:
+        assert torch.equal(off[key], zeroed[key]), key
+    assert not torch.equal(off["log_assignment"], full["log_assignment"])
+
+
 def test_geometric_switch_changes_trained_model(group):
     data = group_inputs(group["target"], group["sources"], group["tracks"])
     model = CoMatcher({"correlation": False}).eval()
