@@ -14,7 +14,8 @@ default ``group``). All runs use the same known camera and seed. ``--weights FIL
 CoMatcher runs a multi-view file (``reconstruct --weights``); ``--suffix`` names their folders
 apart (``disk_comatcher_SUFFIX``), e.g. ``--methods disk+comatcher --reuse-features --weights
 out/training/v2/run_late/comatcher_mv_best.pt --suffix v2``; ``--weights untrained`` gives zero
-gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation on or off.
+gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation on or off,
+``--target-cross`` / ``--no-target-cross`` the Target Cross blocks.
 ``kangaroo-wide`` and ``milk-wide`` are wide-baseline subsets of the real validation sets
 (tuning data).
 """
@@ -170,6 +171,7 @@ def run_groupmatch(
     features_from: Path | None,
     weights: Path | None = None,
     correlation: bool | None = None,
+    target_cross: bool | None = None,
 ) -> dict:
     features, matcher = method.split("+")
     matcher, _, score_norm = matcher.partition("@")
@@ -182,6 +184,7 @@ def run_groupmatch(
                 "type": matcher,
                 "weights": str(weights) if weights else None,
                 **({} if correlation is None else {"correlation": correlation}),
+                **({} if target_cross is None else {"target_cross": target_cross}),
             },
             "camera": {"model": model, "params": params},
             "grouping": {"score_norm": score_norm or "group"},
@@ -231,6 +234,12 @@ def main() -> None:
         default=None,
         help="CoMatcher's multi-view correlation on or off (default: the pipeline's)",
     )
+    parser.add_argument(
+        "--target-cross",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="CoMatcher's Target Cross on or off (default: the pipeline's)",
+    )
     args = parser.parse_args()
 
     rows = []
@@ -266,6 +275,7 @@ def main() -> None:
                     features_of.get(kind),
                     args.weights if comatcher else None,
                     args.correlation,
+                    args.target_cross,
                 )
                 features_of.setdefault(kind, out / "features.h5")
             wall = time.perf_counter() - start

@@ -69,6 +69,9 @@ class MatcherConfig:
     # alone were the one setting not behind pairwise LightGlue in SfM on the real validation
     # scenes (kangaroo +0.21, milk +0.00 AUC@5; with it -0.85, -0.59; docs/MODEL_CARD.md)
     correlation: bool = False
+    # CoMatcher: Target Cross (the pass's copies of the target exchange features); off, each
+    # source-target pair keeps its own target features
+    target_cross: bool = True
 
 
 @dataclass

@@ -381,6 +381,7 @@ def make_comatcher(config: Config):
         device=select_device(config.device),
         filter_threshold=config.matcher.filter_threshold,
         correlation=config.matcher.correlation,
+        target_cross=config.matcher.target_cross,
     )
 
 

@@ -879,6 +879,9 @@ def test_the_pipeline_default_loads_the_shipped_file_and_untrained_zeroes_the_ga
     assert trained.conf["correlation"] is False
     on = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"correlation": True}}))
     assert on.conf["correlation"] is True
+    assert trained.conf["target_cross"] is True
+    off = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"target_cross": False}}))
+    assert off.conf["target_cross"] is False
     path = str(shipped_weight_path("comatcher_disk.pt"))
     given = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"weights": path}}))
     state = trained.multiview_state_dict(compact=True)  # layers without blocks: random, unused
