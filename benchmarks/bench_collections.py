@@ -180,6 +180,19 @@ def reference(scene: str) -> tuple[Path | None, dict | None]:
     return best, {**cost, **model_stats(pycolmap.Reconstruction(str(best)), stats["images"])}
 
 
+def verified_pairs(database: Path, min_inliers: int = 15) -> set:
+    """The pairs of a COLMAP database with a verified geometry of ``min_inliers`` or more
+    (COLMAP's own minimum), as sorted name pairs."""
+    with pycolmap.Database.open(database) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, counts = db.read_two_view_geometry_num_inliers()
+    return {
+        tuple(sorted(names[i] for i in pycolmap.pair_id_to_image_pair(p)))
+        for p, c in zip(pair_ids, counts, strict=True)
+        if c >= min_inliers
+    }
+
+
 def metrics_of(row: dict, gt: Path | None, total: int) -> dict:
     """Against the reference ``gt`` (its registered images) when there is one, else the model's
     own numbers out of the ``total`` photos."""
@@ -199,7 +212,7 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench_collections")
     parser.add_argument("--first", type=int, help="a smoke run on the first N photos only")
     args = parser.parse_args()
-    rows = []
+    rows, recalls = [], []
     for scene in args.scenes:
         work = args.work / (f"{scene}-first{args.first}" if args.first else scene)
         work.mkdir(parents=True, exist_ok=True)
@@ -220,6 +233,16 @@ def main() -> None:
                 rows.append((scene, method, row, metrics_of(row, gt, total)))
         if ref_cost:
             rows.append((scene, "COLMAP, every pair (the reference)", ref_cost, ref_cost))
+            verified = verified_pairs(CACHE / scene / "colmap" / "database.db")
+            chosen = _pairs(work / "default")
+            n = len(photo_names(scene, None))
+            kept = len(chosen & verified)
+            recalls.append(
+                f"{scene}: pairs.txt holds {kept} of the {len(verified)} pairs COLMAP verifies "
+                f"from every pair (recall {kept / len(verified):.3f}), matching {len(chosen)} "
+                f"pairs ({len(chosen) / n:.1f} per image)"
+            )
+
     print(
         f"\nDISK {args.max_keypoints} at --resize-max {args.resize_max}; AUC and rotation error "
         "against the COLMAP reference from every pair (pseudo ground truth)"
@@ -247,6 +270,8 @@ def main() -> None:
         )
         if row.get("same_pairs") is False:
             print(f"  (!) {scene} {method}: pairs.txt differs from the default's")
+    print()
+    print("\n".join(recalls))
 
 
 if __name__ == "__main__":
