@@ -24,8 +24,9 @@ Per run: wall time, pairs and peak resident memory of every stage; registered im
 mean track length, reprojection error and models. Pose accuracy (AUC@5/10/20 of the relative
 poses, rotation error) is against the collection's COLMAP reconstruction from every pair at 8192
 SIFT features (``out/real/<scene>/colmap``, ``benchmarks/build_real_reference.py``): pseudo
-ground truth, as MegaDepth's, which favours COLMAP's own SIFT. That reference run's own cost is
-printed beside it (from its timing file and the memory log ``out/real/<scene>.mem.log``).
+ground truth, as MegaDepth's, which favours COLMAP's own SIFT. That reference's model numbers
+and peak memory (the log ``out/real/<scene>.mem.log``) are printed beside it, not its times: it
+was built while other work shared the machine.
 
 Each run's row is kept in ``--work/<scene>/<method>.json``; a rerun prints the kept rows and
 runs only the missing ones (an interrupted ``reconstruct`` resumes where it stopped; its stage
@@ -171,7 +172,8 @@ def reference(scene: str) -> tuple[Path | None, dict | None]:
     stats = read_reference(CACHE / scene / REFERENCE)["stats"]
     models = [p.parent for p in (CACHE / scene / "colmap" / "sparse").glob("*/images.bin")]
     best = max(models, key=lambda p: pycolmap.Reconstruction(str(p)).num_reg_images())
-    cost = {"timings": stats["timings"], "num_models": len(stats["models"]), "pairs": "all"}
+    # its times are not given: its runs shared the machine (and were paused) while other work ran
+    cost = {"num_models": len(stats["models"]), "pairs": "all", "wall": float("nan")}
     log = CACHE / f"{scene}.mem.log"  # sampled every 10 s by the session's queue script
     if log.is_file():
         peaks = [int(ln.split("VmHWM:")[1].split()[0]) for ln in log.read_text().splitlines()
