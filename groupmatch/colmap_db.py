@@ -3,8 +3,9 @@ two-view geometric verification (pycolmap).
 
 Cameras: ``--camera-model`` with ``--camera-params`` sets one known camera shared by all images
 (kept fixed by the mapper); otherwise each image gets COLMAP's guess from its EXIF focal length
-(or 1.2 x the longest side without EXIF), and images of the same size and EXIF focal share a camera,
-or with ``per_image`` (``--camera-mode per-image``) each image has its own.
+(or 1.2 x the longest side without EXIF), and images of the same size, EXIF focal and EXIF camera
+(make and model) share a camera, or with ``per_image`` (``--camera-mode per-image``) each image has
+its own.
 """
 
 from __future__ import annotations
@@ -106,6 +107,16 @@ def check_camera(known: KnownCamera, width: int, height: int) -> None:
         )
 
 
+def exif_camera_model(path: Path) -> str | None:
+    """COLMAP's EXIF camera key of a photo ("make-model-focal-WxH"; None without an EXIF make,
+    model and focal length)."""
+    try:
+        bitmap = pycolmap.Bitmap.read(path, False)
+    except Exception:  # a format pycolmap cannot read: the size alone decides
+        return None
+    return None if bitmap is None else bitmap.exif_camera_model()
+
+
 def make_cameras(
     image_dir: Path,
     names: list[str],
@@ -113,8 +124,9 @@ def make_cameras(
     known: KnownCamera | None,
     per_image: bool = False,
 ) -> tuple[list[pycolmap.Camera], dict[str, int]]:
-    """Cameras and, per image, the index of its camera in that list (``per_image``: one camera
-    per image, each from its own EXIF or size)."""
+    """Cameras and, per image, the index of its camera in that list: images share one when they
+    have the same size, focal guess and EXIF camera (make and model); ``per_image``: one camera
+    per image, each from its own EXIF or size."""
     if known is not None:
         w, h = sizes[names[0]]
         others = [n for n in names if sizes[n] != (w, h)]
@@ -138,7 +150,10 @@ def make_cameras(
             focal = guess.mean_focal_length() * max(w, h) / max(guess.width, guess.height)
         except Exception:  # unreadable EXIF or format pycolmap does not know
             focal_prior, focal = False, 1.2 * max(w, h)
-        key = name if per_image else (w, h, round(focal, 3), focal_prior)
+        if per_image:
+            key = name
+        else:  # two camera bodies at one size and focal are still two cameras
+            key = (w, h, round(focal, 3), focal_prior, exif_camera_model(image_dir / name))
         if key not in keys:
             cam = pycolmap.Camera(
                 model="SIMPLE_RADIAL", width=w, height=h, params=[focal, w / 2, h / 2, 0.0]

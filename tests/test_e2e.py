@@ -1,6 +1,7 @@
 """End to end: photos -> reconstruct -> evaluate against ground truth, through the CLI."""
 
 import json
+import struct
 
 import numpy as np
 import pycolmap
@@ -109,6 +110,23 @@ def test_global_mapper(synth_scene, tmp_path):
     assert "global_mapper.cc" in (out / "log.txt").read_text()  # GLOMAP's own log, captured
 
 
+def _exif(make: str, model: str, focal_mm: float) -> bytes:
+    """A JPEG APP1 segment whose EXIF gives a camera make, model and focal length."""
+    strings = [make.encode() + b"\0", model.encode() + b"\0"]
+    sub_at = 8 + 2 + 3 * 12 + 4  # IFD0: make, model, the Exif IFD's offset
+    data_at = sub_at + 2 + 12 + 4  # the Exif IFD: the focal length
+    entries, data = b"", b""
+    for tag, text in zip((0x010F, 0x0110), strings, strict=True):
+        entries += struct.pack("<HHII", tag, 2, len(text), data_at + len(data))
+        data += text
+    entries += struct.pack("<HHII", 0x8769, 4, 1, sub_at)
+    focal = struct.pack("<HHII", 0x920A, 5, 1, data_at + len(data))
+    data += struct.pack("<II", round(focal_mm * 100), 100)
+    tiff = b"II*\0" + struct.pack("<IH", 8, 3) + entries + b"\0" * 4
+    body = b"Exif\0\0" + tiff + struct.pack("<H", 1) + focal + b"\0" * 4 + data
+    return b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body
+
+
 def test_cameras_shared_by_size_and_exif_or_one_per_image(tmp_path):
     import cv2
 
@@ -123,6 +141,15 @@ def test_cameras_shared_by_size_and_exif_or_one_per_image(tmp_path):
     cameras, index = make_cameras(tmp_path, names, sizes, None, per_image=True)
     assert len(cameras) == 3 and sorted(index.values()) == [0, 1, 2]
     assert [cameras[index[n]].params[0] for n in names] == [192, 192, 192]  # 1.2 x longest side
+    # one size and focal, two camera bodies (EXIF make and model): two cameras
+    ok, jpeg = cv2.imencode(".jpg", np.zeros((120, 160, 3), np.uint8))
+    bodies = {"d.jpg": "Cam A", "e.jpg": "Cam B", "f.jpg": "Cam A"}  # not in its sensor list
+    for name, model in bodies.items():
+        data = jpeg.tobytes()
+        (tmp_path / name).write_bytes(data[:2] + _exif("Acme", model, 24.0) + data[2:])
+    sizes = dict.fromkeys(bodies, (160, 120))
+    cameras, index = make_cameras(tmp_path, sorted(bodies), sizes, None)
+    assert len(cameras) == 2 and index == {"d.jpg": 0, "e.jpg": 1, "f.jpg": 0}
 
 
 def test_per_image_cameras(synth_scene, tmp_path):
