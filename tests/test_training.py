@@ -335,3 +335,13 @@ def test_training_configs_load_and_name_no_absolute_path():
     late = load_config(root / "train_comatcher_v2_late.yaml")
     assert late["model"]["layers"] == [6, 7, 8]
     assert late["data"] == load_config(root / "train_comatcher_v2.yaml")["data"]  # shared data
+
+
+def test_a_config_mix_replaces_the_default_mix(tmp_path):
+    from groupmatch.training.config import load_config
+
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump({"data": {"mix": {"real": 1.0}, "size": [64, 48]}}))
+    data = load_config(path)["data"]
+    assert data["mix"] == {"real": 1.0} and data["size"] == [64, 48]
+    assert data["overlap_kind"] == "pixel"  # the rest of data still merges with the defaults

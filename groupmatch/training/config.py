@@ -70,10 +70,15 @@ default_config = {
 }
 
 
+# settings a config gives whole: a mix names every source it draws from, so {real: 1.0} is
+# real groups only, not real added to the default's synthetic share
+WHOLE = ("mix",)
+
+
 def _merge(base: dict, new: dict) -> dict:
     out = copy.deepcopy(base)
     for k, v in (new or {}).items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
+        if isinstance(v, dict) and isinstance(out.get(k), dict) and k not in WHOLE:
             out[k] = _merge(out[k], v)
         else:
             out[k] = v
