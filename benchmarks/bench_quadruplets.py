@@ -96,11 +96,8 @@ SPLITS = {
     },
     "real-val": {"kangaroo": "real", "milk": "real"},
 }
-FIRST_RANSAC_SEED = {
-    "eval": 0,
-    "tune": 1,
-    "real-val": 1,
-}  # seeds step by 2: the splits never share one
+# seeds step by 2: the eval split never shares one with the tuning splits (tune, real-val)
+FIRST_RANSAC_SEED = {"eval": 0, "tune": 1, "real-val": 1}
 NO_ADAPT = {"depth_confidence": -1, "width_confidence": -1}
 DEFAULT_VARIANTS = ['{"depth_confidence": -1, "width_confidence": -1}', "{}"]
 
