@@ -44,8 +44,11 @@ browser:
 		&& (apt-get update -qq && apt-get install -y -qq chromium >/dev/null) \
 		|| echo "chromium not installed: the report rendering test will skip"; }
 
+# two pytest workers (pytest-xdist), each with its share of the cores (tests/conftest.py): much
+# of a run is one-threaded (mapping, verification, Python), so two at once finish sooner
+TEST_WORKERS ?= 2
 test: setup browser
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal --durations=15
 
 lint: setup
 	$(BIN)/ruff check groupmatch groupmatch_cli tests benchmarks

@@ -144,6 +144,7 @@ def test_the_comatcher_file_is_recorded_by_content(tmp_path):
 
 
 def test_stage_records_keep_each_stage_peak_memory(tmp_path):
+    import mmap
     import sys
 
     import numpy as np
@@ -152,12 +153,17 @@ def test_stage_records_keep_each_stage_peak_memory(tmp_path):
 
     if not sys.platform.startswith("linux"):
         pytest.skip("the per-stage peak needs /proc/self/clear_refs")
+
+    def touch(megabytes: int) -> None:
+        # new pages from the kernel: a malloc in a long-lived test worker may reuse pages that
+        # are resident already, and then the peak does not move
+        with mmap.mmap(-1, megabytes << 20) as block:
+            np.frombuffer(block, dtype=np.uint8)[:] = 1
+
     records, timings, memory = StageRecords(tmp_path), {}, {}
     with records.run("features", {"x": 1}, timings, memory):
-        big = np.ones(50_000_000)  # 400 MB, touched
-        del big
+        touch(400)
     with records.run("overlap", {"x": 1}, timings, memory):
-        small = np.ones(1_000_000)
-        del small
+        touch(8)
     assert memory["features"] >= memory["overlap"] + 350  # the peak was reset between stages
     assert set(timings) == set(memory) == {"features", "overlap"}
