@@ -40,17 +40,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import time
 from pathlib import Path
 
 import pycolmap
 
-from groupmatch.config import load_config, save_config
+from groupmatch.colmap_db import verified_pairs
+from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate
 from groupmatch.mapping import mapper_options, model_stats
-from groupmatch.pipeline import reconstruct
+from groupmatch.pipeline import reconstruct, start_from_features
 from groupmatch.reference import REFERENCE, read_reference
 from groupmatch.stages import peak_memory_mb, reset_peak_memory
 
@@ -87,11 +87,7 @@ def run_pipeline(scene: str, method: str, work: Path, args) -> dict:
     out = work / method
     config = pipeline_config(scene, method, work, args)
     if method == "lightglue" and not (out / "config.yaml").is_file():
-        # the default's features: an OUT holding them and this run's settings resumes there
-        out.mkdir(parents=True, exist_ok=True)
-        save_config(config, out / "config.yaml")
-        shutil.copyfile(work / "default" / "features.h5", out / "features.h5.tmp")
-        os.replace(out / "features.h5.tmp", out / "features.h5")
+        start_from_features(out, work / "default" / "features.h5", config)  # the default's
     start = time.perf_counter()
     summary = reconstruct(REAL / scene / "images", out, config, progress=False)
     row = {
@@ -182,19 +178,6 @@ def reference(scene: str) -> tuple[Path | None, dict | None]:
     return best, {**cost, **model_stats(pycolmap.Reconstruction(str(best)), stats["images"])}
 
 
-def verified_pairs(database: Path, min_inliers: int = 15) -> set:
-    """The pairs of a COLMAP database with a verified geometry of ``min_inliers`` or more
-    (COLMAP's own minimum), as sorted name pairs."""
-    with pycolmap.Database.open(database) as db:
-        names = {im.image_id: im.name for im in db.read_all_images()}
-        pair_ids, counts = db.read_two_view_geometry_num_inliers()
-    return {
-        tuple(sorted(names[i] for i in pycolmap.pair_id_to_image_pair(p)))
-        for p, c in zip(pair_ids, counts, strict=True)
-        if c >= min_inliers
-    }
-
-
 def metrics_of(row: dict, gt: Path | None, total: int) -> dict:
     """Against the reference ``gt`` (its registered images) when there is one, else the model's
     own numbers out of the ``total`` photos."""
@@ -235,7 +218,8 @@ def main() -> None:
                 rows.append((scene, method, row, metrics_of(row, gt, total)))
         if ref_cost:
             rows.append((scene, "COLMAP, every pair (the reference)", ref_cost, ref_cost))
-            verified = verified_pairs(CACHE / scene / "colmap" / "database.db")
+            # COLMAP's own minimum of 15 inliers for a verified pair
+            verified = set(verified_pairs(CACHE / scene / "colmap" / "database.db", 15))
             chosen = _pairs(work / "default")
             n = len(photo_names(scene, None))
             kept = len(chosen & verified)

@@ -9,13 +9,18 @@ two references:
 - **covisible**: the pairs whose true co-visibility is at least ``--min-truth`` (0.3, the pairs
   that clearly overlap);
 - **verified**: the pairs that matching every pair verifies: the overlap stage's geometric check
-  (mutual nearest neighbours, MAGSAC) on all pairs, with at least its ``min_inliers`` inliers.
+  (mutual nearest neighbours, MAGSAC) on all pairs, with at least its ``min_inliers`` inliers;
+- **exhaustive** (``--exhaustive``; slow: LightGlue on every pair): the pairs that
+  ``groupmatch reconstruct --pairs exhaustive --matcher lightglue`` verifies on the same features
+  (COLMAP's two-view geometry, 15 inliers or more, COLMAP's own minimum), the issue's reference.
+  The run is kept in the scene's folder (``exhaustive-lightglue``) and resumes.
 
 Per scene and ``top_k``: pairs matched per image (pairs / images), recall of each reference,
 and the overlap stage's time. ``top_k`` 20 is the pipeline's default.
 
     .venv/bin/python benchmarks/bench_pairs.py                        # 60, 100, 200 views
     .venv/bin/python benchmarks/bench_pairs.py --images 100 --top-k 10 20 --seeds 21
+    .venv/bin/python benchmarks/bench_pairs.py --images 100 200 --top-k 20 --seeds 21 --exhaustive
 """
 
 from __future__ import annotations
@@ -27,8 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from groupmatch.colmap_db import verified_pairs
+from groupmatch.config import load_config
 from groupmatch.features import extract
 from groupmatch.io import list_feature_names
+from groupmatch.pipeline import reconstruct, start_from_features
 from groupmatch.retrieval import (
     _check_features,
     _conf,
@@ -69,6 +77,22 @@ def verified_by_checking_all(features: Path, names: list[str]) -> set[tuple[int,
     return set(check_tracks(feats, every, conf)[1])
 
 
+def verified_by_exhaustive_matching(
+    scene: Path, features: Path, names: list[str], max_keypoints: int
+) -> set[tuple[int, int]]:
+    """The pairs that ``--pairs exhaustive --matcher lightglue`` verifies on ``features`` (15
+    inliers or more), from a pipeline run kept in ``scene/exhaustive-lightglue``."""
+    out = scene / "exhaustive-lightglue"
+    settings = {"type": "disk", "max_keypoints": max_keypoints}  # no resize at these sizes
+    every_pair = {"pairs": {"mode": "exhaustive"}, "matcher": {"type": "lightglue"}}
+    config = load_config(None, {"features": settings, **every_pair})
+    if not (out / "config.yaml").is_file():
+        start_from_features(out, features, config)
+    reconstruct(scene / "images", out, config, progress=False)
+    index = {name: i for i, name in enumerate(names)}
+    return {tuple(sorted((index[a], index[b]))) for a, b in verified_pairs(out / "database.db", 15)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", nargs="+", type=int, default=[60, 100, 200])
@@ -81,13 +105,19 @@ def main() -> None:
     parser.add_argument("--size", nargs=2, type=int, default=[320, 240])
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench_pairs")
     parser.add_argument("--json", type=Path)
+    parser.add_argument(
+        "--exhaustive",
+        action="store_true",
+        help="Also the pairs LightGlue verifies when every pair is matched (slow).",
+    )
     args = parser.parse_args()
 
     print(
         "| scene | top_k | expand | pairs / image | recall, co-visible >= "
-        f"{args.min_truth:g} | recall, verified by all pairs | overlap s |"
+        f"{args.min_truth:g} | recall, verified by all pairs | recall, LightGlue on all pairs "
+        "| overlap s |"
     )
-    print("|" + "---|" * 7)
+    print("|" + "---|" * 8)
     rows = []
     for preset in args.presets:
         for n in args.images:
@@ -100,6 +130,11 @@ def main() -> None:
                 iu = zip(*np.triu_indices(len(names), 1), strict=True)
                 covisible = {(int(i), int(j)) for i, j in iu if truth[i, j] >= args.min_truth}
                 verified = verified_by_checking_all(features, names)
+                exhaustive = (
+                    verified_by_exhaustive_matching(out, features, names, args.max_keypoints)
+                    if args.exhaustive
+                    else None
+                )
                 for k, expand in [(k, e) for k in args.top_k for e in args.expand]:
                     conf = {"top_k": k, "expand": expand}
                     start = time.perf_counter()
@@ -121,13 +156,23 @@ def main() -> None:
                         "verified": len(verified),
                         "recall_covisible": pair_recall(pairs, covisible),
                         "recall_verified": pair_recall(pairs, verified),
+                        "exhaustive": None if exhaustive is None else len(exhaustive),
+                        "recall_exhaustive": None
+                        if exhaustive is None
+                        else pair_recall(pairs, exhaustive),
                         "seconds": seconds,
                     }
                     rows.append(row)
+                    lightglue = (
+                        "-"
+                        if exhaustive is None
+                        else f"{row['recall_exhaustive']:.3f} ({len(exhaustive)})"
+                    )
                     print(
                         f"| {out.name} | {k} | {expand} | {row['pairs_per_image']:.1f} "
                         f"| {row['recall_covisible']:.3f} ({len(covisible)}) "
-                        f"| {row['recall_verified']:.3f} ({len(verified)}) | {seconds:.1f} |",
+                        f"| {row['recall_verified']:.3f} ({len(verified)}) "
+                        f"| {lightglue} | {seconds:.1f} |",
                         flush=True,
                     )
     if args.json:

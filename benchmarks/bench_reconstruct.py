@@ -24,17 +24,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import time
 from pathlib import Path
 
 import pycolmap
 
-from groupmatch.config import load_config, save_config
+from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate
 from groupmatch.mapping import mapper_options
-from groupmatch.pipeline import reconstruct
+from groupmatch.pipeline import reconstruct, start_from_features
 from groupmatch.synthetic import synthesize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -195,11 +194,9 @@ def run_groupmatch(
         kept = out.with_name(out.name + ".features.h5")
         shutil.copyfile(features_from, kept)
     shutil.rmtree(out, ignore_errors=True)
-    if reuse:
-        # reuse the features of an earlier method: an OUT with this run's settings resumes
-        out.mkdir(parents=True)
-        save_config(config, out / "config.yaml")
-        os.replace(kept, out / "features.h5")
+    if reuse:  # the features of an earlier method
+        start_from_features(out, kept, config)
+        kept.unlink()
     summary = reconstruct(images, out, config, progress=False)
     return {
         "model": out / "sparse" / "0",

@@ -206,6 +206,20 @@ def verify_pair(
     )
 
 
+def verified_pairs(database: Path, min_inliers: int = 1) -> dict[tuple[str, str], int]:
+    """The pairs of a COLMAP database whose verified two-view geometry has ``min_inliers`` or
+    more inliers: (name0, name1), the names sorted, -> inliers."""
+    with pycolmap.Database.open(database) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, counts = db.read_two_view_geometry_num_inliers()
+    pairs = {}
+    for pair_id, count in zip(pair_ids, counts, strict=True):
+        if count >= min_inliers:
+            a, b = sorted(names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
+            pairs[a, b] = int(count)
+    return pairs
+
+
 def database_ok(path: Path, names: list[str]) -> bool:
     """Whether ``path`` is a COLMAP database holding exactly the images ``names``; read-only
     (pycolmap's open would write to it)."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import sys
 from collections import Counter
 from contextlib import contextmanager
@@ -103,6 +104,22 @@ def prepare_output(image_dir: Path, out_dir: Path, config: Config, overwrite: bo
         remove_outputs(out_dir, OUTPUT_FILES)
     out_dir.mkdir(parents=True, exist_ok=True)
     save_config(config, saved_path)
+
+
+def start_from_features(out_dir: Path | str, features: Path | str, config: Config) -> Path:
+    """Make ``out_dir`` a new OUT for ``config`` that starts from a copy of ``features`` (an
+    earlier run's ``features.h5``, made with the same feature settings): a run there extracts
+    only what the file lacks. Used to compare matchers on the same features."""
+    out_dir = Path(out_dir)
+    for name in ("config.yaml", "features.h5"):
+        if (out_dir / name).exists():
+            raise GroupmatchError(f"{out_dir / name} exists: start from features in a new folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_config(config, out_dir / "config.yaml")
+    tmp = out_dir / "features.h5.tmp"
+    shutil.copyfile(features, tmp)
+    os.replace(tmp, out_dir / "features.h5")
+    return out_dir
 
 
 def open_records(out_dir: Path) -> StageRecords:

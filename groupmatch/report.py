@@ -17,6 +17,7 @@ import numpy as np
 import pycolmap
 
 from . import viz
+from .colmap_db import verified_pairs
 from .errors import GroupmatchError
 from .export import image_dir_of
 from .text import plural
@@ -69,21 +70,14 @@ def report_pairs(database: Path, max_pairs: int = 3) -> list[tuple[str, str, int
     the most inliers, the median one and the one with the fewest."""
     if not database.is_file():
         return []
-    with pycolmap.Database.open(database) as db:
-        names = {im.image_id: im.name for im in db.read_all_images()}
-        pair_ids, counts = db.read_two_view_geometry_num_inliers()
     ranked = sorted(
-        (
-            (int(c), *pycolmap.pair_id_to_image_pair(p))
-            for p, c in zip(pair_ids, counts, strict=True)
-            if c > 0
-        ),
-        key=lambda x: (-x[0], names[x[1]], names[x[2]]),
+        ((a, b, c) for (a, b), c in verified_pairs(database).items()),
+        key=lambda x: (-x[2], x[0], x[1]),
     )
     if not ranked:
         return []
     picks = np.unique(np.linspace(0, len(ranked) - 1, min(max_pairs, len(ranked))).round())
-    return [(names[ranked[k][1]], names[ranked[k][2]], ranked[k][0]) for k in picks.astype(int)]
+    return [ranked[k] for k in picks.astype(int)]
 
 
 def _best_image(out_dir: Path) -> str | None:

@@ -2,6 +2,7 @@
 
 import inspect
 
+import h5py
 import pytest
 
 import groupmatch
@@ -75,3 +76,27 @@ def test_pairs_file_with_unknown_image(tmp_path, synth_scene):
     )
     with pytest.raises(groupmatch.GroupmatchError, match="names 'nope.png'"):
         groupmatch.reconstruct(synth_scene / "images", tmp_path / "out", config, progress=False)
+
+
+def test_a_run_started_from_another_runs_features_extracts_nothing(tmp_path):
+    from groupmatch.errors import GroupmatchError
+    from groupmatch.io import read_features
+    from groupmatch.pipeline import extract_into, start_from_features
+
+    scene = groupmatch.synthesize(tmp_path / "scene", num_images=5, seed=3, size=(200, 150))
+    conf = {"features": {"type": "sift", "max_keypoints": 256}, "matcher": {"type": "nn"}}
+    config = groupmatch.load_config(None, conf)
+    extract_into(scene / "images", tmp_path / "a", config, progress=False)
+    source = tmp_path / "a" / "features.h5"
+    # features changed on purpose: a re-extraction would not give these back
+    with h5py.File(source, "r+") as fd:
+        fd["000.png/keypoints"][0] = [1.5, 2.5]
+    start_from_features(tmp_path / "b", source, config)
+    summary = groupmatch.reconstruct(scene / "images", tmp_path / "b", config, progress=False)
+    assert summary["registered"] >= 4
+    kpts = read_features(tmp_path / "b" / "features.h5", "000.png")["keypoints"]
+    assert kpts[0].tolist() == [1.5, 2.5]
+    with pytest.raises(
+        GroupmatchError, match=r"b/config.yaml exists: start from features in a new"
+    ):
+        start_from_features(tmp_path / "b", source, config)

@@ -65,6 +65,25 @@ def test_report_pairs(run):
     assert report_pairs(out / "missing.db") == []
 
 
+def test_verified_pairs_read_the_database_tables(run):
+    import sqlite3
+
+    from groupmatch.colmap_db import verified_pairs
+
+    out, _ = run
+    with sqlite3.connect(out / "database.db") as db:
+        names = dict(db.execute("SELECT image_id, name FROM images"))
+        rows = db.execute("SELECT pair_id, rows FROM two_view_geometries WHERE rows > 0").fetchall()
+    # COLMAP's pair id: image_id1 * 2147483647 + image_id2, with image_id1 < image_id2
+    expected = {tuple(sorted((names[p // 2147483647], names[p % 2147483647]))): n for p, n in rows}
+    assert len(expected) >= 5
+    assert verified_pairs(out / "database.db") == expected
+    cut = sorted(expected.values())[len(expected) // 2]
+    assert verified_pairs(out / "database.db", cut) == {
+        k: n for k, n in expected.items() if n >= cut
+    }
+
+
 def test_write_report(run):
     out, images = run
     path = write_report(out, images)
