@@ -80,7 +80,13 @@ def main() -> None:
         }
         if ref["source"] == "colmap":
             row["models"] = st["models"]
+            row["colmap_points"] = st["points"]
             row["track_length"] = round(st["mean_track_length"], 2)
+            row["per_kind"] = {
+                k: (v["points"], round(v["mean_track_length"], 2))
+                for k, v in (st.get("triangulated") or {}).items()
+                if k in REFERENCE_FEATURES
+            }
         if args.labels and scene in split_of:
             t = time.time()
             cache = build_scene(scene, conf, scene_seed(rconf, scene), progress=False)
@@ -96,7 +102,8 @@ def main() -> None:
     for r in rows:
         kinds = ", ".join(f"{k} {n} ({tl})" for k, (n, tl) in r["per_kind"].items())
         if r["source"] == "colmap":
-            kinds = f"{r['points']} ({r['track_length']}); models {r['models']}"
+            added = "".join(f" + {k} {n} ({tl})" for k, (n, tl) in r["per_kind"].items())
+            kinds = f"{r['colmap_points']} ({r['track_length']}){added}; models {r['models']}"
         print(
             f"| {r['scene']} | {r['split']} | {r['source']} | {r['images']} | {r['registered']} "
             f"| {kinds} | {r['mean_reprojection']:.2f} | {r['median_angle']:.1f} "

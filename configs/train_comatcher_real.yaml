@@ -48,7 +48,10 @@ data:
     colmap:                        # reference reconstructions of the sets without gt/
       south-building: {camera_mode: single, camera_model: SIMPLE_RADIAL,
                        camera_params: "852.817,512,384,-0.020211"}   # its SOURCE.md's prior
-      statue-of-liberty: {camera_mode: per_image, camera_model: SIMPLE_RADIAL}
+      # COLMAP's 8997 points label 6 matches a pair there (south-building's 56065: 44), so
+      # DISK points triangulated with its cameras held fixed are added, as the gt scenes have
+      statue-of-liberty: {camera_mode: per_image, camera_model: SIMPLE_RADIAL,
+                          triangulate: [disk]}
 model:
   multiview: true
   geometric: true

@@ -7,7 +7,9 @@ tracks (``tracks.build_tracks``) and triangulated with the cameras held fixed
 (:func:`triangulate_tracks`: DLT, the worst observation dropped while a track reprojects worse
 than ``max_reprojection`` px, at least ``min_views`` views and a triangulation angle of
 ``min_angle`` degrees). A scene without ground truth gets a COLMAP SIFT reconstruction
-(:func:`colmap_reference`), pseudo ground truth as MegaDepth's models are.
+(:func:`colmap_reference`), pseudo ground truth as MegaDepth's models are; where its points are
+few, points of other features are added the same way, with its cameras held fixed
+(:func:`add_triangulated`).
 
 Both are written as ``reference.h5``::
 
@@ -376,6 +378,29 @@ def gt_reference(scene_dir: Path, out_dir: Path, conf: dict | None = None) -> Pa
     for kind in kinds[1:]:
         names = [n for n in names if n in set(scene_names(out_dir / f"{kind}.h5"))]
     cameras, R, t = load_gt(Path(scene_dir) / "gt", names)
+    X, err, ang, obs_img, obs_pt, obs_xy, stats = triangulated_points(
+        out_dir, names, cameras, R, t, kinds, conf
+    )
+    stats["seconds"] = time.time() - t0
+    write_reference(
+        path, "gt", names, cameras, R, t, np.ones(len(names), bool), X, err, ang,
+        obs_img, obs_pt, obs_xy, stats,
+    )  # fmt: skip
+    return path
+
+
+def triangulated_points(
+    out_dir: Path,
+    names: list[str],
+    cameras: list[pycolmap.Camera],
+    R: np.ndarray,
+    t: np.ndarray,
+    kinds: list[str],
+    conf: dict,
+) -> tuple[np.ndarray, ...]:
+    """Points of the feature files ``out_dir/<kind>.h5`` triangulated with the cameras (one per
+    name) held fixed: (X (P, 3), error (P,), angle (P,), obs_image, obs_point, obs_xy, stats per
+    kind); observations index ``names``."""
     pairs = view_pairs(R, conf["pairs_per_image"], conf["max_pair_angle"])
     X_all, obs_img, obs_pt, obs_xy, errs, angs, stats = [], [], [], [], [], [], {}
     offset = 0
@@ -403,24 +428,45 @@ def gt_reference(scene_dir: Path, out_dir: Path, conf: dict | None = None) -> Pa
             "mean_reprojection": float(err.mean()) if len(err) else 0.0,
             "median_angle": float(np.median(ang)) if len(ang) else 0.0,
         }
-    stats["seconds"] = time.time() - t0
-    write_reference(
-        path,
-        "gt",
-        names,
-        cameras,
-        R,
-        t,
-        np.ones(len(names), bool),
-        np.concatenate(X_all),
-        np.concatenate(errs),
-        np.concatenate(angs),
+    return (
+        np.concatenate(X_all or [np.zeros((0, 3))]).reshape(-1, 3),
+        np.concatenate(errs or [np.zeros(0)]),
+        np.concatenate(angs or [np.zeros(0)]),
         np.concatenate(obs_img or [np.zeros(0, np.int64)]),
         np.concatenate(obs_pt or [np.zeros(0, np.int64)]),
         np.concatenate(obs_xy or [np.zeros((0, 2))]),
         stats,
     )
-    return path
+
+
+def add_triangulated(path: Path, out_dir: Path, kinds: list[str], conf: dict | None = None):
+    """Add to a COLMAP reference (``path``) the points of the feature files ``out_dir/<kind>.h5``
+    triangulated with its registered cameras held fixed, as a scene with ``gt/`` gets them.
+    COLMAP's SIFT points alone put few of another extractor's keypoints on a point (6 matches a
+    pair on 135 internet photos). Returns the kinds added (none when all were there already);
+    their numbers are in ``stats["triangulated"]``."""
+    conf = {**default_reference, **(conf or {})}
+    ref = read_reference(path)
+    stats = ref["stats"]
+    done = dict(stats.get("triangulated") or {})
+    todo = [k for k in kinds if k not in done]
+    if not todo:
+        return []
+    t0 = time.time()
+    reg = np.flatnonzero(ref["registered"])
+    X, err, ang, img, pt, xy, added = triangulated_points(
+        out_dir, [ref["names"][i] for i in reg], [ref["cameras"][i] for i in reg],
+        ref["R"][reg], ref["t"][reg], todo, conf,
+    )  # fmt: skip
+    n = len(ref["points3D"])
+    stats["triangulated"] = {**done, **added, "seconds": time.time() - t0}
+    write_reference(
+        path, ref["source"], ref["names"], ref["cameras"], ref["R"], ref["t"], ref["registered"],
+        np.concatenate([ref["points3D"], X]), np.concatenate([ref["error"], err]),
+        np.concatenate([ref["angle"], ang]), np.concatenate([ref["obs_image"], reg[img]]),
+        np.concatenate([ref["obs_point"], n + pt]), np.concatenate([ref["obs_xy"], xy]), stats,
+    )  # fmt: skip
+    return todo
 
 
 default_colmap = {
@@ -429,6 +475,9 @@ default_colmap = {
     "camera_params": "",  # a prior "f,cx,cy,k" at the stored size, or empty
     "max_num_features": 8192,
     "num_threads": -1,  # every core for the mapper (its models vary slightly with threads)
+    # feature kinds whose points are added, triangulated with the model's cameras held fixed
+    # (add_triangulated): COLMAP's own points are too few on some scenes
+    "triangulate": [],
 }
 
 
@@ -538,8 +587,11 @@ def colmap_reference(scene_dir: Path, out_dir: Path, conf: dict | None = None) -
 def write_reference(
     path, source, names, cameras, R, t, registered, X, err, ang, obs_image, obs_point, obs_xy, stats
 ) -> Path:
-    """Write ``reference.h5`` (the module docstring's schema) atomically."""
+    """Write ``reference.h5`` (the module docstring's schema) atomically, replacing one that
+    exists."""
     with atomic_h5(path) as fd:
+        for key in list(fd):
+            del fd[key]
         fd.attrs["source"] = source
         fd.attrs["names"] = json.dumps(list(names))
         fd.attrs["cameras"] = json.dumps([camera_dict(c) for c in cameras])

@@ -12,6 +12,7 @@ import torch
 from groupmatch.features import extract
 from groupmatch.io import read_features
 from groupmatch.reference import (
+    add_triangulated,
     dlt,
     epipolar_distance,
     gt_reference,
@@ -20,6 +21,7 @@ from groupmatch.reference import (
     triangulate_tracks,
     view_pairs,
     wide_baseline_subset,
+    write_reference,
 )
 from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, true_matches_from_gt
@@ -125,26 +127,79 @@ def labelled_scene(tmp_path_factory, one_thread):
     return scene
 
 
+def _depth_errors(scene, ref, points=None) -> np.ndarray:
+    """Relative depth error of each observation of the reference's points (those with index in
+    ``points``, a slice, when given) against the scene's depth maps."""
+    from groupmatch.synthetic.geometry import sample_depth
+
+    gt = load_ground_truth(scene)
+    keep = np.ones(len(ref["obs_point"]), bool)
+    if points is not None:
+        keep = (ref["obs_point"] >= points.start) & (ref["obs_point"] < points.stop)
+    errors = []
+    for i, name in enumerate(ref["names"]):
+        sel = keep & (ref["obs_image"] == i)
+        X = ref["points3D"][ref["obs_point"][sel]]
+        z = X @ gt[name]["R"][2] + gt[name]["t"][2]
+        true = sample_depth(gt[name]["depth"](), ref["obs_xy"][sel].astype(np.float64))
+        ok = np.isfinite(true)
+        errors.append(np.abs(z[ok] / true[ok] - 1))
+    return np.concatenate(errors)
+
+
 def test_reference_points_agree_with_the_depth_maps(labelled_scene):
     ref = read_reference(labelled_scene / "reference.h5")
     assert ref["source"] == "gt" and ref["stats"]["disk"]["points"] > 500
     assert ref["stats"]["sift"]["points"] > 500
-    gt = load_ground_truth(labelled_scene)
-    errors = []
-    for i, name in enumerate(ref["names"]):
-        depth = gt[name]["depth"]()
-        sel = ref["obs_image"] == i
-        X = ref["points3D"][ref["obs_point"][sel]]
-        z = X @ gt[name]["R"][2] + gt[name]["t"][2]
-        from groupmatch.synthetic.geometry import sample_depth
-
-        true = sample_depth(depth, ref["obs_xy"][sel].astype(np.float64))
-        ok = np.isfinite(true)
-        errors.append(np.abs(z[ok] / true[ok] - 1))
-    errors = np.concatenate(errors)
+    errors = _depth_errors(labelled_scene, ref)
     assert np.median(errors) < 0.005 and np.mean(errors < 0.02) > 0.95
     O = reference_covisibility(ref)
     assert np.allclose(O, O.T) and np.all(np.diag(O) == 1) and 0 < O[0, 1] < 1
+
+
+def test_a_colmap_reference_gets_points_of_other_features(labelled_scene, tmp_path):
+    """A COLMAP-like reference (the scene's SIFT points, image 3 unregistered) of a scene
+    without gt/ gets DISK points triangulated with its registered cameras held fixed, once, when
+    its data.real.colmap settings ask; the labels made before are dropped."""
+    from groupmatch.training.real import build_reference, default_real
+
+    ref = read_reference(labelled_scene / "reference.h5")
+    sift = ref["stats"]["sift"]["points"]  # the SIFT points come first
+    obs = ref["obs_point"] < sift
+    registered = np.arange(len(ref["names"])) != 3
+    obs &= registered[ref["obs_image"]]
+    (tmp_path / "datasets" / "s").mkdir(parents=True)
+    (tmp_path / "datasets" / "s" / "images").symlink_to(labelled_scene / "images")  # no gt/
+    cache = tmp_path / "cache" / "s"
+    cache.mkdir(parents=True)
+    path = cache / "reference.h5"
+    write_reference(
+        path, "colmap", ref["names"], ref["cameras"], ref["R"], ref["t"], registered,
+        ref["points3D"][:sift], ref["error"][:sift], ref["angle"][:sift], ref["obs_image"][obs],
+        ref["obs_point"][obs], ref["obs_xy"][obs], {"points": sift},
+    )  # fmt: skip
+    shutil.copy(labelled_scene / "disk.h5", cache / "disk.h5")
+    for old in ("groups.pt", "groups.partial.pt"):
+        (cache / old).write_bytes(b"labels of the reference before")
+    rconf = {
+        **default_real,
+        "datasets": str(tmp_path / "datasets"),
+        "cache": str(tmp_path / "cache"),
+        "colmap": {"s": {"triangulate": ["disk"]}},
+    }
+    assert build_reference("s", rconf) == path
+    assert not (cache / "groups.pt").exists() and not (cache / "groups.partial.pt").exists()
+    dense = read_reference(path)
+    added = dense["stats"]["triangulated"]["disk"]["points"]
+    assert added > 500 and len(dense["points3D"]) == sift + added
+    assert np.array_equal(dense["points3D"][:sift], ref["points3D"][:sift])
+    n_obs = int(obs.sum())
+    assert np.array_equal(dense["obs_point"][:n_obs], ref["obs_point"][obs])
+    assert not (dense["obs_image"][n_obs:] == 3).any()  # not from the unregistered image
+    assert set(np.unique(dense["obs_point"][n_obs:])) == set(range(sift, sift + added))
+    errors = _depth_errors(labelled_scene, dense, slice(sift, sift + added))
+    assert np.median(errors) < 0.005 and np.mean(errors < 0.02) > 0.95
+    assert add_triangulated(path, cache, ["disk"]) == []  # there already
 
 
 def test_sparse_labels_agree_with_depth_labels(labelled_scene):

@@ -40,7 +40,9 @@ from ..features import extract
 from ..io import list_feature_names, read_features
 from ..reference import (
     REFERENCE,
+    add_triangulated,
     colmap_reference,
+    default_colmap,
     default_reference,
     gt_reference,
     normalized,
@@ -311,14 +313,22 @@ def build_reference(scene: str, rconf: dict) -> Path:
     """``reference.h5`` of a scene (``data.real`` settings ``rconf``), built when missing:
     from the gt cameras and :data:`REFERENCE_FEATURES`, or COLMAP's reconstruction."""
     src, out = Path(rconf["datasets"]) / scene, Path(rconf["cache"]) / scene
-    if (out / REFERENCE).is_file():
+    if (out / REFERENCE).is_file() and (src / "gt").is_dir():
         return out / REFERENCE
     if not (src / "images").is_dir():
         raise GroupmatchError(f"{src / 'images'} does not exist: check data.real.datasets")
     out.mkdir(parents=True, exist_ok=True)
-    if not (src / "gt").is_dir():
-        return colmap_reference(src, out, (rconf.get("colmap") or {}).get(scene))
     refconf = {**default_reference, **(rconf.get("reference") or {})}
+    if not (src / "gt").is_dir():
+        cconf = {**default_colmap, **((rconf.get("colmap") or {}).get(scene) or {})}
+        path = colmap_reference(src, out, cconf)
+        for kind in cconf["triangulate"]:
+            extract(src / "images", out / f"{kind}.h5", REFERENCE_FEATURES[kind], progress=False)
+        if add_triangulated(path, out, cconf["triangulate"], refconf):
+            # labels from the reference without those points are out of date
+            (out / CACHE).unlink(missing_ok=True)
+            (out / PARTIAL).unlink(missing_ok=True)
+        return path
     for kind in refconf["features"]:
         extract(src / "images", out / f"{kind}.h5", REFERENCE_FEATURES[kind], progress=False)
     return gt_reference(src, out, refconf)
@@ -331,9 +341,10 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
     src = Path(rconf["datasets"]) / scene
     out = Path(rconf["cache"]) / scene
     cache = out / CACHE
+    reference = build_reference(scene, rconf)  # first: it drops labels it makes out of date
     if cache.is_file():
         return cache
-    ref = read_reference(build_reference(scene, rconf))
+    ref = read_reference(reference)
     fconf = dict(rconf["features"])
     kind = fconf["type"]
     extract(src / "images", out / f"{kind}.h5", fconf, progress=progress)
