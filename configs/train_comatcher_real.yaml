@@ -45,11 +45,13 @@ data:
     no_epipolar_scenes: [ethiopian-head]   # a turntable: the background moves with the object
     groups_per_target: 2
     max_groups: 120                # per scene: balances 29- and 184-photo scenes
-    colmap:                        # reference reconstructions of the sets without gt/
+    # reference reconstructions of the sets without gt/. COLMAP's SIFT points alone label few
+    # DISK matches (6 a pair on statue-of-liberty, 44 on south-building), so DISK points
+    # triangulated with the model's cameras held fixed are added, as the gt scenes have them
+    colmap:
       south-building: {camera_mode: single, camera_model: SIMPLE_RADIAL,
-                       camera_params: "852.817,512,384,-0.020211"}   # its SOURCE.md's prior
-      # COLMAP's 8997 points label 6 matches a pair there (south-building's 56065: 44), so
-      # DISK points triangulated with its cameras held fixed are added, as the gt scenes have
+                       camera_params: "852.817,512,384,-0.020211",   # its SOURCE.md's prior
+                       triangulate: [disk]}
       statue-of-liberty: {camera_mode: per_image, camera_model: SIMPLE_RADIAL,
                           triangulate: [disk]}
 model:
