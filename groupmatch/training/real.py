@@ -311,7 +311,8 @@ REFERENCE_FEATURES = {
 
 def build_reference(scene: str, rconf: dict) -> Path:
     """``reference.h5`` of a scene (``data.real`` settings ``rconf``), built when missing:
-    from the gt cameras and :data:`REFERENCE_FEATURES`, or COLMAP's reconstruction."""
+    from the gt cameras and :data:`REFERENCE_FEATURES`, or COLMAP's reconstruction with the
+    points of the kinds its ``colmap.<scene>.triangulate`` names added."""
     src, out = Path(rconf["datasets"]) / scene, Path(rconf["cache"]) / scene
     if (out / REFERENCE).is_file() and (src / "gt").is_dir():
         return out / REFERENCE
