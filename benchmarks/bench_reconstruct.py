@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import time
 from pathlib import Path
@@ -189,14 +190,15 @@ def run_groupmatch(
             "grouping": {"score_norm": score_norm or "group"},
         },
     )
-    reuse = features_from is not None and features_from.exists()
-    if reuse:  # kept aside first: they may be this method's own earlier run
-        kept = out.with_name(out.name + ".features.h5")
-        shutil.copyfile(features_from, kept)
+    source = features_from if features_from is not None and features_from.exists() else None
+    if source is not None and out in source.parents:  # this method's own earlier run: set aside
+        source = out.with_name(out.name + ".features.h5")
+        os.replace(features_from, source)
     shutil.rmtree(out, ignore_errors=True)
-    if reuse:  # the features of an earlier method
-        start_from_features(out, kept, config)
-        kept.unlink()
+    if source is not None:  # the features of an earlier run, copied once
+        start_from_features(out, source, config)
+        if source != features_from:
+            source.unlink()
     summary = reconstruct(images, out, config, progress=False)
     return {
         "model": out / "sparse" / "0",
