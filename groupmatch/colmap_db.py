@@ -11,6 +11,7 @@ its own.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sqlite3
 from concurrent.futures import ThreadPoolExecutor
@@ -110,11 +111,30 @@ def check_camera(known: KnownCamera, width: int, height: int) -> None:
 def exif_camera_model(path: Path) -> str | None:
     """COLMAP's EXIF camera key of a photo ("make-model-focal-WxH"; None without an EXIF make,
     model and focal length)."""
+    return _photo_exif(path)[2]
+
+
+def _photo_exif(path: Path) -> tuple[float | None, tuple[int, int] | None, str | None]:
+    """A photo's EXIF focal length in pixels (None without one), stored size and COLMAP camera
+    key, from one read of the file: what ``pycolmap.infer_camera_from_image`` reads, kept per
+    file version, since a run asks for every photo's camera more than once."""
+    path = Path(path)
+    try:
+        stat = path.stat()
+    except OSError:
+        return None, None, None
+    return _read_photo_exif(str(path), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=4096)
+def _read_photo_exif(path: str, mtime_ns: int, size: int):
     try:
         bitmap = pycolmap.Bitmap.read(path, False)
     except Exception:  # a format pycolmap cannot read: the size alone decides
-        return None
-    return None if bitmap is None else bitmap.exif_camera_model()
+        bitmap = None
+    if bitmap is None:
+        return None, None, None
+    return bitmap.exif_focal_length(), (bitmap.width, bitmap.height), bitmap.exif_camera_model()
 
 
 def make_cameras(
@@ -143,17 +163,14 @@ def make_cameras(
     index: dict[str, int] = {}
     for name in names:
         w, h = sizes[name]
-        try:
-            guess = pycolmap.infer_camera_from_image(image_dir / name)
-            focal_prior = guess.has_prior_focal_length
-            # the guess is for the file's stored size; express the focal in the decoded size
-            focal = guess.mean_focal_length() * max(w, h) / max(guess.width, guess.height)
-        except Exception:  # unreadable EXIF or format pycolmap does not know
-            focal_prior, focal = False, 1.2 * max(w, h)
+        exif_focal, stored, exif_key = _photo_exif(image_dir / name)
+        focal_prior = exif_focal is not None and exif_focal > 0
+        # the EXIF focal is for the file's stored size; express it in the decoded size
+        focal = exif_focal * max(w, h) / max(stored) if focal_prior else 1.2 * max(w, h)
         if per_image:
             key = name
         else:  # two camera bodies at one size and focal are still two cameras
-            key = (w, h, round(focal, 3), focal_prior, exif_camera_model(image_dir / name))
+            key = (w, h, round(focal, 3), focal_prior, exif_key)
         if key not in keys:
             cam = pycolmap.Camera(
                 model="SIMPLE_RADIAL", width=w, height=h, params=[focal, w / 2, h / 2, 0.0]

@@ -151,6 +151,23 @@ def test_cameras_shared_by_size_and_exif_or_one_per_image(tmp_path):
     sizes = dict.fromkeys(bodies, (160, 120))
     cameras, index = make_cameras(tmp_path, sorted(bodies), sizes, None)
     assert len(cameras) == 2 and index == {"d.jpg": 0, "e.jpg": 1, "f.jpg": 0}
+    # a body in COLMAP's sensor list: its EXIF focal (in pixels) is a prior, as COLMAP guesses it
+    data = jpeg.tobytes()
+    (tmp_path / "g.jpg").write_bytes(
+        data[:2] + _exif("NIKON CORPORATION", "NIKON D70", 24.0) + data[2:]
+    )
+    guess = pycolmap.infer_camera_from_image(tmp_path / "g.jpg")
+    assert guess.has_prior_focal_length
+    cameras, _ = make_cameras(tmp_path, ["g.jpg"], {"g.jpg": (160, 120)}, None)
+    assert cameras[0].has_prior_focal_length
+    assert cameras[0].params[0] == pytest.approx(guess.mean_focal_length())
+    # decoded at half the stored size: the focal halves
+    cameras, _ = make_cameras(tmp_path, ["g.jpg"], {"g.jpg": (80, 60)}, None)
+    assert cameras[0].params[0] == pytest.approx(guess.mean_focal_length() / 2)
+    # the same name with new contents is read again, not taken from the last read
+    (tmp_path / "g.jpg").write_bytes(data)
+    cameras, _ = make_cameras(tmp_path, ["g.jpg"], {"g.jpg": (160, 120)}, None)
+    assert not cameras[0].has_prior_focal_length and cameras[0].params[0] == 192
 
 
 def test_per_image_cameras(synth_scene, tmp_path):
