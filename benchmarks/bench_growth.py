@@ -5,9 +5,11 @@ turn) at a small resolution, DISK 512, the default pipeline (CoMatcher, retrieva
 ``exhaustive_below``, incremental mapping), one ``groupmatch reconstruct`` process per scene.
 Per stage and N: the time (``summary.json`` timings) and the peak resident memory of the process
 during the stage (``peak_memory_mb``: what earlier stages hold and did not give back counts too;
-Ray workers not counted), then the exponent b of a
-least-squares fit t ~ N^b. For reference, N log N over the same N has the exponent printed in
-the last row. The peak memory holds the process's fixed part (Python, torch, the models: about
+Ray workers not counted), then the exponent b of a least-squares fit t ~ N^b, and the exponent
+c of t ~ P^c against the pairs P the run matched: the scenes' cameras circle one room, so the
+partners of an image grow with N, and a stage linear in the pairs it works on shows c near 1
+where its b is larger. For reference, N log N over the same N has the exponent printed in the
+last row. The peak memory holds the process's fixed part (Python, torch, the models: about
 0.5 GB), so its growth is read from the memory added per added image between consecutive N:
 constant for linear growth, rising for faster growth (the last column: the last step's slope
 over the first's).
@@ -69,10 +71,12 @@ def main() -> None:
     head = " | ".join(f"N={n}" for n in ns)
     steps = " | ".join(f"{a}-{b}" for a, b in zip(ns, ns[1:], strict=False))
     print(
-        f"| stage | time (s): {head} | exponent | peak memory (MB): {head} "
+        f"| stage | time (s): {head} | exponent in N | exponent in pairs "
+        f"| peak memory (MB): {head} "
         f"| MB per added image: {steps} | last / first |"
     )
-    print("|" + "---|" * (3 * len(ns) + 2))
+    print("|" + "---|" * (3 * len(ns) + 3))
+    pairs = [summaries[n]["pairs"] for n in ns]
     rows = []
     for stage in STAGES:
         t = [summaries[n]["timings"].get(stage) for n in ns]
@@ -83,16 +87,20 @@ def main() -> None:
         ]
         ratio = slopes[-1] / slopes[0] if slopes and slopes[0] and slopes[-1] else float("nan")
         row = {"stage": stage, "seconds": t, "memory_mb": m, "mb_per_image": slopes,
-               "time_exponent": exponent(ns, t), "memory_slope_ratio": ratio}  # fmt: skip
+               "time_exponent": exponent(ns, t), "pairs_exponent": exponent(pairs, t),
+               "memory_slope_ratio": ratio}  # fmt: skip
         rows.append(row)
         fmt = " | ".join("-" if v is None else f"{v:.1f}" for v in t)
         mem = " | ".join("-" if v is None else f"{v:.0f}" for v in m)
         per = " | ".join("-" if v is None else f"{v:.2f}" for v in slopes)
-        print(f"| {stage} | {fmt} | {row['time_exponent']:.2f} | {mem} | {per} | {ratio:.2f} |")
+        print(
+            f"| {stage} | {fmt} | {row['time_exponent']:.2f} | {row['pairs_exponent']:.2f} "
+            f"| {mem} | {per} | {ratio:.2f} |"
+        )
     nlogn = exponent(ns, [n * np.log(n) for n in ns])
     blank = " | ".join("" for _ in ns)
     blank_steps = " | ".join("" for _ in ns[1:])
-    print(f"| N log N | {blank} | {nlogn:.2f} | {blank} | {blank_steps} | |")
+    print(f"| N log N | {blank} | {nlogn:.2f} | | {blank} | {blank_steps} | |")
     print()
     print("| N | registered | pairs | pairs / image | passes | total s |")
     print("|---|---|---|---|---|---|")

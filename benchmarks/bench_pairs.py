@@ -13,7 +13,9 @@ two references:
 - **exhaustive** (``--exhaustive``; slow: LightGlue on every pair): the pairs that
   ``groupmatch reconstruct --pairs exhaustive --matcher lightglue`` verifies on the same features
   (COLMAP's two-view geometry, 15 inliers or more, COLMAP's own minimum), the issue's reference.
-  The run is kept in the scene's folder (``exhaustive-lightglue``) and resumes.
+  The run is kept in the scene's folder (``exhaustive-lightglue``) and resumes. Its pairs with
+  ``--strong`` (100) inliers or more are a fourth column: the pairs that hold a model together,
+  without the wide pairs that barely pass.
 
 Per scene and ``top_k``: pairs matched per image (pairs / images), recall of each reference,
 and the overlap stage's time. ``top_k`` 20 is the pipeline's default.
@@ -78,10 +80,10 @@ def verified_by_checking_all(features: Path, names: list[str]) -> set[tuple[int,
 
 
 def verified_by_exhaustive_matching(
-    scene: Path, features: Path, names: list[str], max_keypoints: int
+    scene: Path, features: Path, names: list[str], max_keypoints: int, min_inliers: int = 15
 ) -> set[tuple[int, int]]:
-    """The pairs that ``--pairs exhaustive --matcher lightglue`` verifies on ``features`` (15
-    inliers or more), from a pipeline run kept in ``scene/exhaustive-lightglue``."""
+    """The pairs that ``--pairs exhaustive --matcher lightglue`` verifies on ``features``
+    (``min_inliers`` or more), from a pipeline run kept in ``scene/exhaustive-lightglue``."""
     out = scene / "exhaustive-lightglue"
     settings = {"type": "disk", "max_keypoints": max_keypoints}  # no resize at these sizes
     every_pair = {"pairs": {"mode": "exhaustive"}, "matcher": {"type": "lightglue"}}
@@ -90,7 +92,8 @@ def verified_by_exhaustive_matching(
         start_from_features(out, features, config)
     reconstruct(scene / "images", out, config, progress=False)
     index = {name: i for i, name in enumerate(names)}
-    return {tuple(sorted((index[a], index[b]))) for a, b in verified_pairs(out / "database.db", 15)}
+    verified = verified_pairs(out / "database.db", min_inliers)
+    return {tuple(sorted((index[a], index[b]))) for a, b in verified}
 
 
 def main() -> None:
@@ -105,6 +108,7 @@ def main() -> None:
     parser.add_argument("--size", nargs=2, type=int, default=[320, 240])
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench_pairs")
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--strong", type=int, default=100, help="inliers of a strong pair")
     parser.add_argument(
         "--exhaustive",
         action="store_true",
@@ -115,9 +119,9 @@ def main() -> None:
     print(
         "| scene | top_k | expand | pairs / image | recall, co-visible >= "
         f"{args.min_truth:g} | recall, verified by all pairs | recall, LightGlue on all pairs "
-        "| overlap s |"
+        f"| recall, LightGlue on all pairs, {args.strong}+ inliers | overlap s |"
     )
-    print("|" + "---|" * 8)
+    print("|" + "---|" * 9)
     rows = []
     for preset in args.presets:
         for n in args.images:
@@ -132,6 +136,13 @@ def main() -> None:
                 verified = verified_by_checking_all(features, names)
                 exhaustive = (
                     verified_by_exhaustive_matching(out, features, names, args.max_keypoints)
+                    if args.exhaustive
+                    else None
+                )
+                strong = (
+                    verified_by_exhaustive_matching(
+                        out, features, names, args.max_keypoints, args.strong
+                    )
                     if args.exhaustive
                     else None
                 )
@@ -160,6 +171,8 @@ def main() -> None:
                         "recall_exhaustive": None
                         if exhaustive is None
                         else pair_recall(pairs, exhaustive),
+                        "strong": None if strong is None else len(strong),
+                        "recall_strong": None if strong is None else pair_recall(pairs, strong),
                         "seconds": seconds,
                     }
                     rows.append(row)
@@ -168,11 +181,14 @@ def main() -> None:
                         if exhaustive is None
                         else f"{row['recall_exhaustive']:.3f} ({len(exhaustive)})"
                     )
+                    strong_cell = (
+                        "-" if strong is None else f"{row['recall_strong']:.3f} ({len(strong)})"
+                    )
                     print(
                         f"| {out.name} | {k} | {expand} | {row['pairs_per_image']:.1f} "
                         f"| {row['recall_covisible']:.3f} ({len(covisible)}) "
                         f"| {row['recall_verified']:.3f} ({len(verified)}) "
-                        f"| {lightglue} | {seconds:.1f} |",
+                        f"| {lightglue} | {strong_cell} | {seconds:.1f} |",
                         flush=True,
                     )
     if args.json:
