@@ -126,7 +126,7 @@ def _photo_exif(path: Path) -> tuple[float | None, tuple[int, int] | None, str |
     return _read_photo_exif(str(path), stat.st_mtime_ns, stat.st_size)
 
 
-@functools.lru_cache(maxsize=4096)
+@functools.lru_cache(maxsize=65536)  # a few small values a photo: collections of any size
 def _read_photo_exif(path: str, mtime_ns: int, size: int):
     try:
         bitmap = pycolmap.Bitmap.read(path, False)
