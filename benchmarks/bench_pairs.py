@@ -80,10 +80,10 @@ def verified_by_checking_all(features: Path, names: list[str]) -> set[tuple[int,
 
 
 def verified_by_exhaustive_matching(
-    scene: Path, features: Path, names: list[str], max_keypoints: int, min_inliers: int = 15
-) -> set[tuple[int, int]]:
-    """The pairs that ``--pairs exhaustive --matcher lightglue`` verifies on ``features``
-    (``min_inliers`` or more), from a pipeline run kept in ``scene/exhaustive-lightglue``."""
+    scene: Path, features: Path, names: list[str], max_keypoints: int
+) -> dict[tuple[int, int], int]:
+    """The pairs that ``--pairs exhaustive --matcher lightglue`` verifies on ``features`` (15
+    inliers or more) with their inliers, from a run kept in ``scene/exhaustive-lightglue``."""
     out = scene / "exhaustive-lightglue"
     settings = {"type": "disk", "max_keypoints": max_keypoints}  # no resize at these sizes
     every_pair = {"pairs": {"mode": "exhaustive"}, "matcher": {"type": "lightglue"}}
@@ -92,8 +92,8 @@ def verified_by_exhaustive_matching(
         start_from_features(out, features, config)
     reconstruct(scene / "images", out, config, progress=False)
     index = {name: i for i, name in enumerate(names)}
-    verified = verified_pairs(out / "database.db", min_inliers)
-    return {tuple(sorted((index[a], index[b]))) for a, b in verified}
+    verified = verified_pairs(out / "database.db", 15)
+    return {tuple(sorted((index[a], index[b]))): n for (a, b), n in verified.items()}
 
 
 def main() -> None:
@@ -134,17 +134,14 @@ def main() -> None:
                 iu = zip(*np.triu_indices(len(names), 1), strict=True)
                 covisible = {(int(i), int(j)) for i, j in iu if truth[i, j] >= args.min_truth}
                 verified = verified_by_checking_all(features, names)
-                exhaustive = (
+                inliers = (
                     verified_by_exhaustive_matching(out, features, names, args.max_keypoints)
                     if args.exhaustive
                     else None
                 )
+                exhaustive = None if inliers is None else set(inliers)
                 strong = (
-                    verified_by_exhaustive_matching(
-                        out, features, names, args.max_keypoints, args.strong
-                    )
-                    if args.exhaustive
-                    else None
+                    None if inliers is None else {p for p, n in inliers.items() if n >= args.strong}
                 )
                 for k, expand in [(k, e) for k in args.top_k for e in args.expand]:
                     conf = {"top_k": k, "expand": expand}
