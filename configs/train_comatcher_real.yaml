@@ -80,7 +80,9 @@ train:
   num_threads: 2
   checkpoint_every: 20
   val_every: 200
-  val_groups: 24                   # per kind
+  # per kind; the best file is chosen on every real validation group (kangaroo 58 + milk 86):
+  # 24 of them (about 70 pairs) moved the AUC@5 by about 3 from one validation to the next
+  val_groups: {real: null, synthetic: 24, homography: 24}
   score_kinds: [real]
   log_every: 10
   log: log.jsonl

@@ -252,7 +252,7 @@ def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
         mix={"synthetic": 0.5, "homography": 0.5},
         homography={"size": [128, 96], "views": 3, "min_matches": 3, "train_photos": 1},
     )
-    conf["train"].update(val_every=2, val_groups=2)
+    conf["train"].update(val_every=2, val_groups={"synthetic": 2, "homography": 1})
     conf["optim"]["steps"] = 4
     path.write_text(yaml.safe_dump(conf))
     train(path, progress=False)
@@ -265,6 +265,12 @@ def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
         assert r["val"]["score"] == pytest.approx(
             (r["val"]["synthetic"]["auc@5"] + r["val"]["homography"]["auc@5"]) / 2
         )
+    # adaptive LightGlue on the same validation groups, once, beside step 0
+    assert [r["step"] for r in val if "lightglue" in r] == [0]
+    reference = val[0]["lightglue"]
+    for kind in ("synthetic", "homography"):
+        assert reference[kind]["pairs"] == val[0]["val"][kind]["pairs"]
+        assert 0 <= reference[kind]["auc@5"] <= 100
     assert (tmp_path / "h" / BEST).is_file()
     assert cv2.imread(str(tmp_path / "h" / CURVES)).shape[0] > 100
     # both kinds of scene were built; the validation photo is not among the training ones
@@ -273,6 +279,10 @@ def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
     train_photo = load_scene(tmp_path / "data" / "homography_train" / "0000" / "groups.pt")
     val_photo = load_scene(tmp_path / "data" / "homography_val" / "0000" / "groups.pt")
     assert train_photo["photo"] != val_photo["photo"]
+    # val_groups per kind: the homography validation took its one (first) group's pairs
+    assert len(val_photo["groups"]) > 1
+    first_group_pairs = len(val_photo["groups"][0]["sources"])
+    assert {r["val"]["homography"]["pairs"] for r in val} == {first_group_pairs}
 
 
 def test_3d_groups_take_tracks_built_as_inference_builds_them(tmp_path):

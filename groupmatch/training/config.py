@@ -61,7 +61,7 @@ default_config = {
         "num_threads": None,
         "checkpoint_every": 50,
         "val_every": 200,
-        "val_groups": 24,
+        "val_groups": 24,  # per kind: one number, or {kind: number or None (all)}
         "score_kinds": None,  # validation kinds whose mean AUC@5 picks the best file (None: all)
         "log_every": 10,
         "log": "log.jsonl",

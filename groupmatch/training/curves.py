@@ -1,5 +1,6 @@
 """Training curves from ``log.jsonl``: loss terms, and each validation kind's AUC@5, precision
-and recall, drawn into one PNG (``curves.png`` beside the log)."""
+and recall, with adaptive LightGlue's on the same groups as a flat line where the log has it,
+drawn into one PNG (``curves.png`` beside the log)."""
 
 from __future__ import annotations
 
@@ -37,6 +38,11 @@ def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
             )
             for kind in kinds
         }
+        reference = next((r["lightglue"] for r in val if "lightglue" in r), {})
+        for kind in kinds:
+            if kind in reference and series[kind][0]:
+                span = [min(series[kind][0]), max(series[kind][0])]
+                series[f"{kind}, LightGlue"] = (span, [reference[kind][metric]] * 2)
         panels.append(draw_curves(series, f"validation {metric}"))
     top, bottom = np.concatenate(panels[:2], 1), np.concatenate(panels[2:], 1)
     return write_png(png_path, np.concatenate([top, bottom], 0))

@@ -134,10 +134,15 @@ def validate(
 
 def validate_kinds(model, val: dict[str, list[dict]], conf: dict) -> dict[str, dict]:
     """:func:`validate` on each kind of validation scenes; ``score`` is the mean AUC@5 of the
-    kinds ``train.score_kinds`` names (None: all), the one the best file is chosen on."""
+    kinds ``train.score_kinds`` names (None: all), the one the best file is chosen on.
+    ``train.val_groups`` is a number of groups for every kind, or one per kind (a kind it does
+    not name, or names with None, is validated on all its groups)."""
     tconf = conf["train"]
+    counts = tconf["val_groups"]
+    if not isinstance(counts, dict):
+        counts = dict.fromkeys(val, counts)
     out = {
-        kind: validate(model, scenes, tconf["val_groups"], conf["data"]["max_keypoints"])
+        kind: validate(model, scenes, counts.get(kind), conf["data"]["max_keypoints"])
         for kind, scenes in val.items()
         if scenes
     }
@@ -208,8 +213,13 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     end = steps if stop_after is None else min(steps, int(stop_after))
     params = [p for p in model.parameters() if p.requires_grad]
     if val_scenes and step == 0 and end > 0:
-        # the untrained model: where the curves start
-        _log(log_path, {"step": 0, "val": validate_kinds(model, val_scenes, conf), "seconds": 0})
+        # where the curves start, and adaptive LightGlue on the same groups (zero gates and no
+        # correlation are LightGlue exactly): the line a trained file has to pass
+        lightglue = build_model({**mconf, "init": None, "correlation": False}).to(device)
+        record = {"step": 0, "val": validate_kinds(model, val_scenes, conf), "seconds": 0}
+        record["lightglue"] = validate_kinds(lightglue, val_scenes, conf)
+        _log(log_path, record)
+        del lightglue
     bar = tqdm(total=steps, initial=step, desc="train", unit="step", disable=not progress)
     window: list[dict] = []
     t0 = time.time()
