@@ -14,8 +14,8 @@ two references:
   ``groupmatch reconstruct --pairs exhaustive --matcher lightglue`` verifies on the same features
   (COLMAP's two-view geometry, 15 inliers or more, COLMAP's own minimum), the issue's reference.
   The run is kept in the scene's folder (``exhaustive-lightglue``) and resumes. Its pairs with
-  ``--strong`` (100) inliers or more are a fourth column: the pairs that hold a model together,
-  without the wide pairs that barely pass.
+  ``--strong`` (100) inliers or more are one more column per threshold given (``--strong 30 50
+  100``): the pairs that hold a model together, without the wide pairs that barely pass.
 
 Per scene and ``top_k``: pairs matched per image (pairs / images), recall of each reference,
 and the overlap stage's time. ``top_k`` 20 is the pipeline's default.
@@ -108,7 +108,9 @@ def main() -> None:
     parser.add_argument("--size", nargs=2, type=int, default=[320, 240])
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench_pairs")
     parser.add_argument("--json", type=Path)
-    parser.add_argument("--strong", type=int, default=100, help="inliers of a strong pair")
+    parser.add_argument(
+        "--strong", nargs="+", type=int, default=[100], help="inliers of a strong pair"
+    )
     parser.add_argument(
         "--exhaustive",
         action="store_true",
@@ -116,12 +118,13 @@ def main() -> None:
     )
     args = parser.parse_args()
 
+    strong_heads = "".join(f"| recall, LightGlue on all pairs, {t}+ inliers " for t in args.strong)
     print(
         "| scene | top_k | expand | pairs / image | recall, co-visible >= "
         f"{args.min_truth:g} | recall, verified by all pairs | recall, LightGlue on all pairs "
-        f"| recall, LightGlue on all pairs, {args.strong}+ inliers | overlap s |"
+        f"{strong_heads}| overlap s |"
     )
-    print("|" + "---|" * 9)
+    print("|" + "---|" * (8 + len(args.strong)))
     rows = []
     for preset in args.presets:
         for n in args.images:
@@ -140,9 +143,10 @@ def main() -> None:
                     else None
                 )
                 exhaustive = None if inliers is None else set(inliers)
-                strong = (
-                    None if inliers is None else {p for p, n in inliers.items() if n >= args.strong}
-                )
+                strong = {
+                    t: None if inliers is None else {p for p, n in inliers.items() if n >= t}
+                    for t in args.strong
+                }
                 for k, expand in [(k, e) for k in args.top_k for e in args.expand]:
                     conf = {"top_k": k, "expand": expand}
                     start = time.perf_counter()
@@ -168,8 +172,11 @@ def main() -> None:
                         "recall_exhaustive": None
                         if exhaustive is None
                         else pair_recall(pairs, exhaustive),
-                        "strong": None if strong is None else len(strong),
-                        "recall_strong": None if strong is None else pair_recall(pairs, strong),
+                        "strong": {t: None if r is None else len(r) for t, r in strong.items()},
+                        "recall_strong": {
+                            t: None if r is None else pair_recall(pairs, r)
+                            for t, r in strong.items()
+                        },
                         "seconds": seconds,
                     }
                     rows.append(row)
@@ -178,14 +185,15 @@ def main() -> None:
                         if exhaustive is None
                         else f"{row['recall_exhaustive']:.3f} ({len(exhaustive)})"
                     )
-                    strong_cell = (
-                        "-" if strong is None else f"{row['recall_strong']:.3f} ({len(strong)})"
+                    strong_cells = "".join(
+                        "| - " if r is None else f"| {pair_recall(pairs, r):.3f} ({len(r)}) "
+                        for r in strong.values()
                     )
                     print(
                         f"| {out.name} | {k} | {expand} | {row['pairs_per_image']:.1f} "
                         f"| {row['recall_covisible']:.3f} ({len(covisible)}) "
                         f"| {row['recall_verified']:.3f} ({len(verified)}) "
-                        f"| {lightglue} | {strong_cell} | {seconds:.1f} |",
+                        f"| {lightglue} {strong_cells}| {seconds:.1f} |",
                         flush=True,
                     )
     if args.json:
