@@ -44,6 +44,7 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
 from groupmatch.colmap_db import verified_pairs
@@ -168,9 +169,14 @@ def reference(scene: str) -> tuple[Path | None, dict | None]:
     stats = read_reference(CACHE / scene / REFERENCE)["stats"]
     models = [p.parent for p in (CACHE / scene / "colmap" / "sparse").glob("*/images.bin")]
     best = max(models, key=lambda p: pycolmap.Reconstruction(str(p)).num_reg_images())
-    # its times are not given: its runs shared the machine (and were paused) while other work ran
-    cost = {"num_models": len(stats["models"]), "pairs": "all", "wall": float("nan")}
-    log = CACHE / f"{scene}.mem.log"  # sampled every 10 s by the session's queue script
+    # COLMAP's steps alone (reference.h5 records them); a reference built while other work
+    # shared the machine has no fair times: say so where they are quoted
+    timings = stats.get("timings", {})
+    cost = {"num_models": len(stats["models"]), "pairs": "all", "timings": timings}
+    cost["wall"] = sum(timings.values()) if timings else float("nan")
+    # sampled every 10 s by the session's queue script: the whole build (its DISK and SIFT
+    # training features too), not COLMAP's steps alone
+    log = CACHE / f"{scene}.mem.log"
     if log.is_file():
         peaks = [int(ln.split("VmHWM:")[1].split()[0]) for ln in log.read_text().splitlines()
                  if "VmHWM:" in ln]  # fmt: skip
@@ -219,14 +225,21 @@ def main() -> None:
         if ref_cost:
             rows.append((scene, "COLMAP, every pair (the reference)", ref_cost, ref_cost))
             # COLMAP's own minimum of 15 inliers for a verified pair
-            verified = set(verified_pairs(CACHE / scene / "colmap" / "database.db", 15))
+            inliers = verified_pairs(CACHE / scene / "colmap" / "database.db", 15)
+            inliers = {tuple(sorted(p)): k for p, k in inliers.items()}
             chosen = _pairs(work / "default")
             n = len(photo_names(scene, None))
-            kept = len(chosen & verified)
+            strong = []
+            for least in (15, 30, 50, 100):
+                verified = {p for p, k in inliers.items() if k >= least}
+                kept = len(chosen & verified)
+                share = kept / len(verified) if verified else float("nan")
+                strong.append(f"{least}+ inliers {kept}/{len(verified)} ({share:.3f})")
+            missed = [k for p, k in inliers.items() if p not in chosen]
             recalls.append(
-                f"{scene}: pairs.txt holds {kept} of the {len(verified)} pairs COLMAP verifies "
-                f"from every pair (recall {kept / len(verified):.3f}), matching {len(chosen)} "
-                f"pairs ({len(chosen) / n:.1f} per image)"
+                f"{scene}: pairs.txt ({len(chosen)} pairs, {len(chosen) / n:.1f} per image) holds "
+                f"of the pairs COLMAP verifies from every pair: {', '.join(strong)}; the pairs "
+                f"it leaves out have a median of {np.median(missed) if missed else 0:.0f} inliers"
             )
 
     print(
