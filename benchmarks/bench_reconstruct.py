@@ -15,7 +15,8 @@ CoMatcher runs a multi-view file (``reconstruct --weights``); ``--suffix`` names
 apart (``disk_comatcher_SUFFIX``), e.g. ``--methods disk+comatcher --reuse-features --weights
 out/training/v2/run_late/comatcher_mv_best.pt --suffix v2``; ``--weights untrained`` gives zero
 gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation on or off,
-``--target-cross`` / ``--no-target-cross`` the Target Cross blocks.
+``--target-cross`` / ``--no-target-cross`` the Target Cross blocks, ``--rematch-below N``
+matches pass pairs left with fewer than N matches again with LightGlue (``matcher.rematch_below``).
 ``kangaroo-wide`` and ``milk-wide`` are wide-baseline subsets of the real validation sets
 (tuning data).
 """
@@ -172,6 +173,7 @@ def run_groupmatch(
     weights: Path | None = None,
     correlation: bool | None = None,
     target_cross: bool | None = None,
+    rematch_below: int | None = None,
 ) -> dict:
     features, matcher = method.split("+")
     matcher, _, score_norm = matcher.partition("@")
@@ -185,6 +187,7 @@ def run_groupmatch(
                 "weights": str(weights) if weights else None,
                 **({} if correlation is None else {"correlation": correlation}),
                 **({} if target_cross is None else {"target_cross": target_cross}),
+                **({} if rematch_below is None else {"rematch_below": rematch_below}),
             },
             "camera": {"model": model, "params": params},
             "grouping": {"score_norm": score_norm or "group"},
@@ -239,6 +242,11 @@ def main() -> None:
         default=None,
         help="CoMatcher's Target Cross on or off (default: the pipeline's)",
     )
+    parser.add_argument(
+        "--rematch-below",
+        type=int,
+        help="matcher.rematch_below: pass pairs with fewer matches go to LightGlue too",
+    )
     args = parser.parse_args()
 
     rows = []
@@ -275,6 +283,7 @@ def main() -> None:
                     args.weights if comatcher else None,
                     args.correlation,
                     args.target_cross,
+                    args.rematch_below,
                 )
                 features_of.setdefault(kind, out / "features.h5")
             wall = time.perf_counter() - start

@@ -72,6 +72,9 @@ class MatcherConfig:
     # CoMatcher: Target Cross (the pass's copies of the target exchange features); off, each
     # source-target pair keeps its own target features
     target_cross: bool = True
+    # CoMatcher: a pass pair left with fewer matches than this is matched again on its own by
+    # LightGlue and keeps the result with more matches (0: off; groupwise.rematch_weak_pairs)
+    rematch_below: int = 0
 
 
 @dataclass

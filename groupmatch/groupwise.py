@@ -3,7 +3,9 @@
 Follows a :class:`groupmatch.schedule.Schedule`: every pass writes the matches of all its
 (source, target) pairs to ``matches.h5`` (as ``source/target``, ``matches0`` over the source's
 keypoints); pairs left with one source go through pairwise LightGlue. Passes whose pairs are all
-stored already are skipped, so an interrupted run resumes.
+stored already are skipped, so an interrupted run resumes. With ``rematch_below``, a pass pair
+left with fewer matches than that is matched again on its own by pairwise LightGlue, and keeps
+whichever result has more matches (:func:`rematch_weak_pairs`).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 
+import h5py
 import numpy as np
 from tqdm import tqdm
 
@@ -23,6 +26,8 @@ from .schedule import Pass, Schedule
 from .tracks import group_key, read_tracks, track_group_members
 
 CHUNK = 16  # passes per atomic commit of matches.h5
+# attribute of a pass pair that rematch_weak_pairs checked: which matcher's result it keeps
+REMATCHED = "rematched"
 
 
 def _stored(done: set[str], a: str, b: str) -> bool:
@@ -57,9 +62,11 @@ def run(
     matches_path: Path,
     progress: bool = True,
     executor=None,
+    rematch_below: int = 0,
 ) -> dict:
     """Run the cross-group part of ``schedule`` (indices into ``names``), the passes and the
-    pairwise rest on ``executor`` (default: this process); returns counts.
+    pairwise rest on ``executor`` (default: this process); returns counts. rematch_below: see
+    :func:`rematch_weak_pairs` (0: off).
 
     A stored pair is kept only when it was matched the way this schedule matches it (the same
     pass of the same group, or on its own): after the photos changed, the passes of groups
@@ -112,6 +119,10 @@ def run(
                     write_matches(fd, names[s], target, m0, s0, pass_context[id(p)])
                 bar.update()
     bar.close()
+    pass_pairs = [(names[s], names[p.target]) for p in schedule.passes for s in p.sources]
+    rematched = rematch_weak_pairs(
+        pairwise_matcher, features_path, matches_path, pass_pairs, rematch_below, progress, executor
+    )
     pairwise = [(names[a], names[b]) for a, b in schedule.pairwise]
     match_pairs(
         pairwise_matcher,
@@ -121,4 +132,77 @@ def run(
         progress=progress,
         executor=executor,
     )
-    return {"passes": len(schedule.passes), "passes_run": len(todo), "pairwise": len(pairwise)}
+    return {
+        "passes": len(schedule.passes),
+        "passes_run": len(todo),
+        "pairwise": len(pairwise),
+        **rematched,
+    }
+
+
+def rematch_weak_pairs(
+    pairwise_matcher,
+    features_path: Path,
+    matches_path: Path,
+    pairs: Sequence[tuple[str, str]],
+    below: int,
+    progress: bool = True,
+    executor=None,
+) -> dict[str, int]:
+    """Match again on their own, with ``pairwise_matcher``, the stored pass pairs (source,
+    target) that have fewer than ``below`` matches, and keep whichever result has more
+    matches. A pass can leave a hard pair with few matches where LightGlue alone finds more
+    (an easy source sharing the target's copy); this keeps such a pair from being lost at a
+    pairwise matcher's cost on the few pairs it checks.
+
+    The pair keeps its pass's ``context`` (so later runs keep it like any pass pair) and gets
+    the attribute ``rematched`` (``"lightglue"`` or ``"comatcher"``, the result it kept); a
+    pair that has it is not checked again, so an interrupted run resumes. Returns the number of
+    pairs checked (``rematched``) and of those that took LightGlue's matches
+    (``rematch_replaced``), counted over ``pairs``."""
+    if below <= 0 or not pairs:
+        return {"rematched": 0, "rematch_replaced": 0}
+    scratch = matches_path.with_name(f"{matches_path.stem}.rematch.h5")
+    scratch.unlink(missing_ok=True)  # a killed run's: its photos may have changed since
+    with h5py.File(matches_path, "r") as fd:  # a pass writes its pairs as source/target
+        stored = [(a, b, fd.get(names_to_pair(a, b))) for a, b in pairs]
+        weak = [
+            (a, b)
+            for a, b, grp in stored
+            if grp is not None
+            and REMATCHED not in grp.attrs
+            and int((grp["matches0"][()] > -1).sum()) < below
+        ]
+    if weak:
+        match_pairs(
+            pairwise_matcher,
+            features_path,
+            weak,
+            scratch,
+            progress=progress,
+            desc="rematching",
+            executor=executor,
+        )
+        with atomic_h5(matches_path) as fd, h5py.File(scratch, "r") as other:
+            for a, b in weak:
+                key = names_to_pair(a, b)
+                theirs = other[key]
+                ours_n = int((fd[key]["matches0"][()] > -1).sum())
+                if int((theirs["matches0"][()] > -1).sum()) > ours_n:
+                    context = fd[key].attrs.get("context")
+                    m0, s0 = theirs["matches0"][()], theirs["matching_scores0"][()]
+                    write_matches(fd, a, b, m0, s0, context)
+                    fd[key].attrs[REMATCHED] = "lightglue"
+                else:
+                    fd[key].attrs[REMATCHED] = "comatcher"
+        scratch.unlink()
+    with h5py.File(matches_path, "r") as fd:
+        kept = [
+            fd[key].attrs.get(REMATCHED)
+            for key in (names_to_pair(a, b) for a, b in pairs)
+            if key in fd
+        ]
+    return {
+        "rematched": sum(k is not None for k in kept),
+        "rematch_replaced": sum(k == "lightglue" for k in kept),
+    }

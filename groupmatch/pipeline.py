@@ -599,6 +599,7 @@ def _run_stages(
                 matches_path,
                 progress=progress,
                 executor=executor,
+                rematch_below=config.matcher.rematch_below,
             )
         cache.keep_only(set())
         # connecting matched every member pair of a group, co-visible or not
@@ -613,6 +614,9 @@ def _run_stages(
             # what this run computed: less than the above when it kept an earlier run's work
             "groups_connected": connected,
             "passes_run": run_counts["passes_run"],
+            # matcher.rematch_below: pass pairs matched again by LightGlue, and those it won
+            "rematched": run_counts["rematched"],
+            "rematch_replaced": run_counts["rematch_replaced"],
         }
     else:
         with stage("matching"):

@@ -104,7 +104,11 @@ def stage_settings(config: dict, images: list[str] | None = None) -> dict[str, d
         PIPELINE_GROUPING_SOURCE,
     )
     connecting = _pick(config, "matcher", "connecting", "camera", "verification.max_error", "seed")
+    # rematching follows the passes: the intra-group pairs do not depend on it
+    connecting["matcher"] = {k: v for k, v in config["matcher"].items() if k != "rematch_below"}
     matcher = dict(config["matcher"])
+    if not matcher.get("rematch_below"):  # off: recorded as the runs before the option were
+        matcher.pop("rematch_below", None)
     weights = comatcher_weights(matcher["weights"]) if comatcher else matcher["weights"]
     if weights is not None:  # the file's content: a retrained file is matched again
         matcher["weights_sha1"] = file_digest(weights)
