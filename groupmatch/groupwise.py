@@ -30,6 +30,11 @@ CHUNK = 16  # passes per atomic commit of matches.h5
 REMATCHED = "rematched"
 
 
+def _num_matches(pair) -> int:
+    """Matches of a stored pair (an h5 group with ``matches0``)."""
+    return int((pair["matches0"][()] > -1).sum())
+
+
 def _stored(done: set[str], a: str, b: str) -> bool:
     return names_to_pair(a, b) in done or names_to_pair(b, a) in done
 
@@ -169,9 +174,7 @@ def rematch_weak_pairs(
         weak = [
             (a, b)
             for a, b, grp in stored
-            if grp is not None
-            and REMATCHED not in grp.attrs
-            and int((grp["matches0"][()] > -1).sum()) < below
+            if grp is not None and REMATCHED not in grp.attrs and _num_matches(grp) < below
         ]
     if weak:
         match_pairs(
@@ -187,8 +190,7 @@ def rematch_weak_pairs(
             for a, b in weak:
                 key = names_to_pair(a, b)
                 theirs = other[key]
-                ours_n = int((fd[key]["matches0"][()] > -1).sum())
-                if int((theirs["matches0"][()] > -1).sum()) > ours_n:
+                if _num_matches(theirs) > _num_matches(fd[key]):
                     context = fd[key].attrs.get("context")
                     m0, s0 = theirs["matches0"][()], theirs["matching_scores0"][()]
                     write_matches(fd, a, b, m0, s0, context)
