@@ -186,8 +186,8 @@ def main() -> None:
                         else f"{row['recall_exhaustive']:.3f} ({len(exhaustive)})"
                     )
                     strong_cells = "".join(
-                        "| - " if r is None else f"| {pair_recall(pairs, r):.3f} ({len(r)}) "
-                        for r in strong.values()
+                        "| - " if r is None else f"| {row['recall_strong'][t]:.3f} ({len(r)}) "
+                        for t, r in strong.items()
                     )
                     print(
                         f"| {out.name} | {k} | {expand} | {row['pairs_per_image']:.1f} "

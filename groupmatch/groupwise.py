@@ -169,13 +169,18 @@ def rematch_weak_pairs(
         return {"rematched": 0, "rematch_replaced": 0}
     scratch = matches_path.with_name(f"{matches_path.stem}.rematch.h5")
     scratch.unlink(missing_ok=True)  # a killed run's: its photos may have changed since
+    kept: dict[str, str] = {}  # pair key -> the result it keeps, for the pairs checked
+    weak = []
     with h5py.File(matches_path, "r") as fd:  # a pass writes its pairs as source/target
-        stored = [(a, b, fd.get(names_to_pair(a, b))) for a, b in pairs]
-        weak = [
-            (a, b)
-            for a, b, grp in stored
-            if grp is not None and REMATCHED not in grp.attrs and _num_matches(grp) < below
-        ]
+        for a, b in pairs:
+            key = names_to_pair(a, b)
+            grp = fd.get(key)
+            if grp is None:
+                continue
+            if REMATCHED in grp.attrs:
+                kept[key] = str(grp.attrs[REMATCHED])
+            elif _num_matches(grp) < below:
+                weak.append((a, b))
     if weak:
         match_pairs(
             pairwise_matcher,
@@ -190,21 +195,16 @@ def rematch_weak_pairs(
             for a, b in weak:
                 key = names_to_pair(a, b)
                 theirs = other[key]
-                if _num_matches(theirs) > _num_matches(fd[key]):
+                kept[key] = (
+                    "lightglue" if _num_matches(theirs) > _num_matches(fd[key]) else "comatcher"
+                )
+                if kept[key] == "lightglue":
                     context = fd[key].attrs.get("context")
                     m0, s0 = theirs["matches0"][()], theirs["matching_scores0"][()]
                     write_matches(fd, a, b, m0, s0, context)
-                    fd[key].attrs[REMATCHED] = "lightglue"
-                else:
-                    fd[key].attrs[REMATCHED] = "comatcher"
+                fd[key].attrs[REMATCHED] = kept[key]
         scratch.unlink()
-    with h5py.File(matches_path, "r") as fd:
-        kept = [
-            fd[key].attrs.get(REMATCHED)
-            for key in (names_to_pair(a, b) for a, b in pairs)
-            if key in fd
-        ]
     return {
-        "rematched": sum(k is not None for k in kept),
-        "rematch_replaced": sum(k == "lightglue" for k in kept),
+        "rematched": len(kept),
+        "rematch_replaced": sum(k == "lightglue" for k in kept.values()),
     }

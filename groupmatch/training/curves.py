@@ -30,6 +30,7 @@ def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
         draw_curves({k: (steps, [r[k] for r in train]) for k in ("nll", "conf")}, "training loss")
     ]
     kinds = sorted({k for r in val for k, v in r["val"].items() if isinstance(v, dict)})
+    reference = next((r["lightglue"] for r in val if "lightglue" in r), {})
     for metric in ("auc@5", "precision", "recall"):
         series = {
             kind: (
@@ -38,7 +39,6 @@ def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
             )
             for kind in kinds
         }
-        reference = next((r["lightglue"] for r in val if "lightglue" in r), {})
         for kind in kinds:
             if kind in reference and series[kind][0]:
                 span = [min(series[kind][0]), max(series[kind][0])]
