@@ -62,6 +62,7 @@ OUTPUT_FILES = (
     "groups.json",
     "tracks.h5",
     "matches.h5",
+    "matches.rematch.h5",  # groupwise.rematch_weak_pairs' scratch, left by a killed run
     "database.db",
     "sparse",
     "summary.json",

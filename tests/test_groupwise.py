@@ -80,3 +80,18 @@ def test_rematching_is_off_at_zero(tmp_path):
     counts = rematch_weak_pairs(lightglue, features, matches, [("a", "t")], below=0)
     assert counts == {"rematched": 0, "rematch_replaced": 0} and lightglue.pairs == 0
     assert len(read_matches(matches, "a", "t")[0]) == 3
+
+
+def test_a_killed_runs_scratch_is_not_trusted_and_overwrite_removes_it(tmp_path):
+    from groupmatch.pipeline import OUTPUT_FILES
+
+    features, matches = _setup(tmp_path)
+    scratch = tmp_path / "matches.rematch.h5"
+    with atomic_h5(scratch) as fd:  # a killed run's LightGlue result for a/t, since changed
+        write_matches(fd, "a", "t", *_matches0(SIZES["a"], 10))
+    lightglue = CountingLightGlue()
+    rematch_weak_pairs(lightglue, features, matches, [("a", "t")], below=6, progress=False)
+    assert lightglue.pairs == 1  # matched again, not read from the old scratch
+    assert len(read_matches(matches, "a", "t")[0]) == 8
+    assert not scratch.exists()
+    assert scratch.name in OUTPUT_FILES  # --overwrite clears one a kill left
