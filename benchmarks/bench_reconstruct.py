@@ -17,8 +17,8 @@ out/training/v2/run_late/comatcher_mv_best.pt --suffix v2``; ``--weights untrain
 gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation on or off,
 ``--target-cross`` / ``--no-target-cross`` the Target Cross blocks, ``--rematch-below N``
 matches pass pairs left with fewer than N matches again with LightGlue (``matcher.rematch_below``).
-``kangaroo-wide`` and ``milk-wide`` are wide-baseline subsets of the real validation sets
-(tuning data).
+``kangaroo-wide`` and ``milk-wide`` are wide-baseline subsets of the real validation sets,
+``kangaroo-all`` and ``milk-all`` the whole sets (tuning data: dense captures, as a collection).
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ SYNTH_SCENES = {
 # view 20-40 degrees from its nearest (reference.wide_baseline_subset), at most 16.
 TUNE_SCENES = {"synth-occluded-seed1": ("occluded", 30, 1, None)}
 REAL_WIDE_SCENES = {"kangaroo-wide": "kangaroo", "milk-wide": "milk"}
+REAL_ALL_SCENES = {"kangaroo-all": "kangaroo", "milk-all": "milk"}
 RENDERED_SCENES = {**SYNTH_SCENES, **TUNE_SCENES, **REAL_WIDE_SCENES}
 
 
@@ -109,6 +110,9 @@ def scene_dirs(name: str, work: Path) -> tuple[Path, Path]:
     if name in REAL_WIDE_SCENES:
         out = real_wide_subset(name, work)
         return out / "images", out / "gt"
+    if name in REAL_ALL_SCENES:
+        src = DATASETS / "real" / REAL_ALL_SCENES[name]
+        return src / "images", src / "gt"
     if name in RENDERED_SCENES:
         preset, n, seed, spacing = RENDERED_SCENES[name]
         out = work / name

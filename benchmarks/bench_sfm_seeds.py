@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 from bench_match_threshold import remap
-from bench_reconstruct import DATASETS, REAL_SCENES, RENDERED_SCENES
+from bench_reconstruct import REAL_SCENES, scene_dirs
 
 from groupmatch.config import load_config
 
@@ -29,7 +29,8 @@ MEANS = ("registered", "num_points3D", "mean_track_length", "rot_err_median_deg"
 
 
 def scene_folder(work: Path, scene: str) -> Path:
-    return work / scene if scene in RENDERED_SCENES else DATASETS / scene
+    """The folder holding the scene's ``gt/``."""
+    return scene_dirs(scene, work)[1].parent
 
 
 def main() -> None:

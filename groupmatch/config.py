@@ -72,8 +72,9 @@ class MatcherConfig:
     # CoMatcher: Target Cross (the pass's copies of the target exchange features); off, each
     # source-target pair keeps its own target features
     target_cross: bool = True
-    # CoMatcher: a pass pair left with fewer matches than this is matched again on its own by
-    # LightGlue and keeps the result with more matches (0: off; groupwise.rematch_weak_pairs).
+    # CoMatcher: a pass pair the overlap stage estimates as co-visible and left with fewer
+    # matches than this is matched again on its own by LightGlue and keeps the result with more
+    # matches (0: off; groupwise.rematch_weak_pairs, groupwise.pass_pairs).
     # Off: on the tuning scenes it gained -0.15 to +0.28 AUC@5 for +34-50% matching time
     # (docs/pipeline.md, "Matching schedule")
     rematch_below: int = 0

@@ -4,8 +4,9 @@ Follows a :class:`groupmatch.schedule.Schedule`: every pass writes the matches o
 (source, target) pairs to ``matches.h5`` (as ``source/target``, ``matches0`` over the source's
 keypoints); pairs left with one source go through pairwise LightGlue. Passes whose pairs are all
 stored already are skipped, so an interrupted run resumes. With ``rematch_below``, a pass pair
-left with fewer matches than that is matched again on its own by pairwise LightGlue, and keeps
-whichever result has more matches (:func:`rematch_weak_pairs`).
+the overlap stage estimates as co-visible and left with fewer matches than that is matched
+again on its own by pairwise LightGlue, and keeps whichever result has more matches
+(:func:`rematch_weak_pairs`).
 """
 
 from __future__ import annotations
@@ -68,10 +69,12 @@ def run(
     progress: bool = True,
     executor=None,
     rematch_below: int = 0,
+    covisible: np.ndarray | None = None,
 ) -> dict:
     """Run the cross-group part of ``schedule`` (indices into ``names``), the passes and the
     pairwise rest on ``executor`` (default: this process); returns counts. rematch_below: see
-    :func:`rematch_weak_pairs` (0: off).
+    :func:`rematch_weak_pairs` (0: off), for the pass pairs :func:`pass_pairs` gives with
+    ``covisible`` (the overlap estimate, ``len(names)`` square; None: every pass pair).
 
     A stored pair is kept only when it was matched the way this schedule matches it (the same
     pass of the same group, or on its own): after the photos changed, the passes of groups
@@ -124,9 +127,14 @@ def run(
                     write_matches(fd, names[s], target, m0, s0, pass_context[id(p)])
                 bar.update()
     bar.close()
-    pass_pairs = [(names[s], names[p.target]) for p in schedule.passes for s in p.sources]
     rematched = rematch_weak_pairs(
-        pairwise_matcher, features_path, matches_path, pass_pairs, rematch_below, progress, executor
+        pairwise_matcher,
+        features_path,
+        matches_path,
+        pass_pairs(schedule, names, covisible),
+        rematch_below,
+        progress,
+        executor,
     )
     pairwise = [(names[a], names[b]) for a, b in schedule.pairwise]
     match_pairs(
@@ -143,6 +151,25 @@ def run(
         "pairwise": len(pairwise),
         **rematched,
     }
+
+
+def pass_pairs(
+    schedule: Schedule, names: Sequence[str], covisible: np.ndarray | None = None
+) -> list[tuple[str, str]]:
+    """The (source, target) pairs of the schedule's passes, in pass order; with ``covisible``
+    (an n x n overlap estimate over ``names``), only those it gives above 0 either way.
+
+    The gate for rematching: weak pass pairs the overlap stage sees nothing common in are
+    mostly views that do not overlap, where a second match costs a LightGlue pair for little
+    (the wide kangaroo subset matches all its pairs: its 47 weak pass pairs all estimate 0, and
+    LightGlue verifies 3 of them; on south-building 365 of 366 weak pass pairs estimate above
+    0)."""
+    return [
+        (names[s], names[t])
+        for p in schedule.passes
+        for s, t in p.pairs
+        if covisible is None or max(covisible[s, t], covisible[t, s]) > 0
+    ]
 
 
 def rematch_weak_pairs(

@@ -601,6 +601,9 @@ def _run_stages(
                 progress=progress,
                 executor=executor,
                 rematch_below=config.matcher.rematch_below,
+                covisible=np.load(out_dir / "overlap.npy", allow_pickle=False)
+                if config.matcher.rematch_below
+                else None,
             )
         cache.keep_only(set())
         # connecting matched every member pair of a group, co-visible or not

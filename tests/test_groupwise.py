@@ -3,8 +3,9 @@
 import h5py
 import numpy as np
 
-from groupmatch.groupwise import REMATCHED, rematch_weak_pairs
+from groupmatch.groupwise import REMATCHED, pass_pairs, rematch_weak_pairs
 from groupmatch.io import atomic_h5, names_to_pair, read_matches, write_features, write_matches
+from groupmatch.schedule import Pass, Schedule
 
 SIZES = {"a": 10, "b": 11, "c": 30, "t": 31}  # keypoints per image: the stub tells them apart
 
@@ -95,3 +96,22 @@ def test_a_killed_runs_scratch_is_not_trusted_and_overwrite_removes_it(tmp_path)
     assert len(read_matches(matches, "a", "t")[0]) == 8
     assert not scratch.exists()
     assert scratch.name in OUTPUT_FILES  # --overwrite clears one a kill left
+
+
+def test_rematching_takes_the_pass_pairs_the_overlap_estimate_sees_as_covisible():
+    names = ["a", "b", "c", "t", "u"]
+    schedule = Schedule(
+        intra={},
+        passes=[
+            Pass(group=0, sources=(0, 1, 2), target=3),
+            Pass(group=0, sources=(0, 1), target=4),
+        ],
+        pairwise=[(2, 4)],
+    )
+    every = [("a", "t"), ("b", "t"), ("c", "t"), ("a", "u"), ("b", "u")]
+    assert pass_pairs(schedule, names) == every
+    covisible = np.zeros((5, 5))
+    covisible[0, 3] = 0.2  # a-t one way
+    covisible[4, 1] = 0.05  # u-b the other way
+    covisible[2, 4] = 0.9  # c-u is pairwise, not a pass pair
+    assert pass_pairs(schedule, names, covisible) == [("a", "t"), ("b", "u")]
