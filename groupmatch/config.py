@@ -75,8 +75,8 @@ class MatcherConfig:
     # CoMatcher: a pass pair the overlap stage estimates as co-visible and left with fewer
     # matches than this is matched again on its own by LightGlue and keeps the result with more
     # matches (0: off; groupwise.rematch_weak_pairs, groupwise.pass_pairs).
-    # Off: on the tuning scenes it gained -0.15 to +0.28 AUC@5 for +34-50% matching time
-    # (docs/pipeline.md, "Matching schedule")
+    # Off: on the tuning scenes, before the gate, it gained -0.15 to +0.28 AUC@5 for +34-50%
+    # matching time (docs/pipeline.md, "Matching schedule"); the gated option is not measured
     rematch_below: int = 0
 
 
