@@ -197,7 +197,7 @@ def rematch_weak_pairs(
     scratch = matches_path.with_name(f"{matches_path.stem}.rematch.h5")
     scratch.unlink(missing_ok=True)  # a killed run's: its photos may have changed since
     kept: dict[str, str] = {}  # pair key -> the result it keeps, for the pairs checked
-    weak = []
+    weak: dict[tuple[str, str], int] = {}  # pair -> the pass's number of matches
     with h5py.File(matches_path, "r") as fd:  # a pass writes its pairs as source/target
         for a, b in pairs:
             key = names_to_pair(a, b)
@@ -206,25 +206,23 @@ def rematch_weak_pairs(
                 continue
             if REMATCHED in grp.attrs:
                 kept[key] = str(grp.attrs[REMATCHED])
-            elif _num_matches(grp) < below:
-                weak.append((a, b))
+            elif (n := _num_matches(grp)) < below:
+                weak[a, b] = n
     if weak:
         match_pairs(
             pairwise_matcher,
             features_path,
-            weak,
+            list(weak),
             scratch,
             progress=progress,
             desc="rematching",
             executor=executor,
         )
         with atomic_h5(matches_path) as fd, h5py.File(scratch, "r") as other:
-            for a, b in weak:
+            for (a, b), ours in weak.items():
                 key = names_to_pair(a, b)
                 theirs = other[key]
-                kept[key] = (
-                    "lightglue" if _num_matches(theirs) > _num_matches(fd[key]) else "comatcher"
-                )
+                kept[key] = "lightglue" if _num_matches(theirs) > ours else "comatcher"
                 if kept[key] == "lightglue":
                     context = fd[key].attrs.get("context")
                     m0, s0 = theirs["matches0"][()], theirs["matching_scores0"][()]
