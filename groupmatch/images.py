@@ -21,6 +21,10 @@ MIN_SIDE = 64  # smaller images hold too few features to match
 def list_images(image_dir: Path | str) -> list[str]:
     """Relative names of the files with an image extension below ``image_dir``, sorted."""
     image_dir = Path(image_dir)
+    if image_dir.is_file():
+        raise GroupmatchError(
+            f"image folder {image_dir} is a file: pass the folder that holds the photos"
+        )
     if not image_dir.is_dir():
         raise GroupmatchError(f"image folder {image_dir} does not exist: pass a folder of photos")
     names = sorted(

@@ -33,6 +33,17 @@ def test_missing_image_folder(tmp_path):
     assert "does not exist" in _last_line(result)
 
 
+def test_a_file_as_the_image_folder(tmp_path):
+    photo = tmp_path / "photo.jpg"
+    photo.write_bytes(b"not read")
+    result = run("reconstruct", photo, tmp_path / "out")
+    assert result.exit_code == 2
+    assert _last_line(result) == (
+        f"error: image folder {photo} is a file: pass the folder that holds the photos"
+    )
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize(
     "model, params, message",
     [
