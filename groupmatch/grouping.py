@@ -275,11 +275,28 @@ def summarize_groups(groups: Sequence[Sequence]) -> str:
     )
 
 
-def write_groups(path: Path | str, groups: Sequence[Sequence[str]], params: dict) -> Path:
-    """Write ``groups.json``: ``{"params": {...}, "groups": [[name, ...], ...]}``, atomically."""
+def write_groups(
+    path: Path | str, groups: Sequence[Sequence[str]], params: dict, replace: bool = True
+) -> Path:
+    """Write ``groups.json``: ``{"params": {...}, "groups": [[name, ...], ...]}``, atomically.
+
+    Without ``replace``, an existing file that holds anything else is a GroupmatchError (and is
+    left as it was); one with the same content is left alone."""
     path = Path(path)
     data = {"params": dict(params), "groups": [[str(name) for name in g] for g in groups]}
-    atomic_write(path, json.dumps(data, indent=1) + "\n")
+    text = json.dumps(data, indent=1) + "\n"
+    if not replace and path.exists():
+        try:
+            same = path.read_text() == text
+        except (OSError, UnicodeDecodeError):
+            same = False
+        if same:
+            return path
+        raise GroupmatchError(
+            f"{path} exists and holds something else (other groups, or not a groups file): "
+            "pass --overwrite to replace it, or -o another file"
+        )
+    atomic_write(path, text)
     return path
 
 
@@ -356,13 +373,14 @@ def run(
     names_path: Path | str | None,
     output_path: Path | str,
     symmetrize: str = "error",
+    replace: bool = True,
     **params,
 ) -> Path:
     """``groupmatch group``: group the images of an overlap matrix and write ``groups.json``.
 
     ``params`` are those of :func:`group_images` (missing ones take :data:`default_params`).
     Without a names file the images are named "0".."N-1". The matrix is checked strictly
-    (``symmetrize="error"``) unless told otherwise.
+    (``symmetrize="error"``) unless told otherwise. ``replace``: as :func:`write_groups`.
     """
     unknown = set(params) - set(default_params)
     if unknown:
@@ -375,4 +393,4 @@ def run(
     if names is None:
         names = [str(i) for i in range(overlap.shape[0])]
     groups = group_images(overlap, **params)
-    return write_groups(output_path, [[names[i] for i in g] for g in groups], params)
+    return write_groups(output_path, [[names[i] for i in g] for g in groups], params, replace)

@@ -783,12 +783,13 @@ def grouping_records(
 ):
     """Around ``groupmatch group``: when ``output`` is a run's ``OUT/groups.json``, groups made
     with other settings or from other files (and the later stages' files) are replaced only with
-    ``overwrite``, and the new ones are recorded; elsewhere it does nothing."""
+    ``overwrite``, and the new ones are recorded; elsewhere it does nothing. Yields whether
+    ``output`` is such a run's file (its records, not the file, then decide a replacement)."""
     output = Path(output)
     out_dir = output.parent
     is_run = (out_dir / "stages.json").exists() or (out_dir / "config.yaml").exists()
     if output.name != "groups.json" or not is_run:
-        yield
+        yield False
         return
 
     def source(path):
@@ -807,4 +808,4 @@ def grouping_records(
     records = open_records(out_dir)
     records.claim("grouping", settings, overwrite)
     with records.run("grouping", settings):
-        yield
+        yield True

@@ -467,8 +467,8 @@ def overlap(out, min_overlap, top_k, overwrite):
 @click.option(
     "--overwrite",
     is_flag=True,
-    help="-o is a run's OUT/groups.json: replace groups made otherwise (and the later stages' "
-    "files there).",
+    help="Replace an -o file that holds other groups; when -o is a run's OUT/groups.json, also "
+    "the later stages' files there.",
 )
 @friendly_errors
 def group(
@@ -486,8 +486,9 @@ def group(
 ):
     """Partition images into groups (the paper's Algorithm 1) from an overlap matrix.
 
-    Into a run's OUT/groups.json, the rule of a rerun applies: groups made with other settings
-    or inputs are replaced only with --overwrite, which also removes the later stages' files."""
+    An -o file that holds other groups is replaced only with --overwrite. Into a run's
+    OUT/groups.json, the rule of a rerun applies: groups made with other settings or inputs are
+    replaced only with --overwrite, which also removes the later stages' files."""
     from groupmatch.grouping import read_groups, run, summarize_groups
     from groupmatch.io import check_output_file
     from groupmatch.pipeline import grouping_records
@@ -501,8 +502,13 @@ def group(
         "score_norm": score_norm,
         "require_covisible": require_covisible,
     }
-    with grouping_records(output, overlap_path, names_path, symmetrize, params, overwrite):
-        path = run(overlap_path, names_path, output, symmetrize=symmetrize, **params)
+    with grouping_records(
+        output, overlap_path, names_path, symmetrize, params, overwrite
+    ) as in_run:
+        replace = overwrite or in_run
+        path = run(
+            overlap_path, names_path, output, symmetrize=symmetrize, replace=replace, **params
+        )
     groups, _ = read_groups(path)
     click.echo(f"{summarize_groups(groups)}; written to {path}")
 

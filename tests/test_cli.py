@@ -1,5 +1,7 @@
 """The command line: one-line errors with exit code 2, nothing of the user's overwritten."""
 
+import json
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -101,8 +103,6 @@ def test_group_command(tmp_path):
         "group", "--overlap", tmp_path / "o.npy", "--names", tmp_path / "names.txt", "-o", out
     )
     assert result.exit_code == 0, result.output
-    import json
-
     groups = json.loads(out.read_text())["groups"]
     # b has the largest degree (2) and takes a (0.5); c sees b (0.4) but not a (0.1 is no edge)
     assert groups == [["b.jpg", "a.jpg"], ["c.jpg"], ["d.jpg"]]
@@ -115,6 +115,7 @@ def test_group_command(tmp_path):
         "-o",
         out,
         "--any-covisible",
+        "--overwrite",  # other groups than the file's
     )
     assert result.exit_code == 0, result.output
     # an edge to one member is enough: c joins with score 0.4
@@ -139,6 +140,33 @@ def test_group_input_errors(tmp_path, matrix, extra, message):
     assert message in _last_line(result)
     assert _last_line(result).startswith("error: ")
     assert not (tmp_path / "g.json").exists()
+
+
+def test_group_replaces_another_file_only_with_overwrite(tmp_path):
+    """A rerun with the same result leaves the -o file; other groups, or a file that is not
+    groups, are refused and kept until --overwrite."""
+    o = tmp_path / "o.npy"
+    np.save(o, np.array([[1, 0.5, 0.5], [0.5, 1, 0.5], [0.5, 0.5, 1]]))
+    out = tmp_path / "g.json"
+    assert run("group", "--overlap", o, "-o", out).exit_code == 0
+    first = out.read_text()
+    assert json.loads(first)["groups"] == [["0", "1", "2"]]
+    assert run("group", "--overlap", o, "-o", out).exit_code == 0
+    assert out.read_text() == first
+    result = run("group", "--overlap", o, "-o", out, "--max-size", 2)
+    assert result.exit_code == 2
+    assert _last_line(result) == (
+        f"error: {out} exists and holds something else (other groups, or not a groups file): "
+        "pass --overwrite to replace it, or -o another file"
+    )
+    assert out.read_text() == first
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    assert run("group", "--overlap", o, "-o", notes).exit_code == 2
+    assert notes.read_text() == "mine"
+    result = run("group", "--overlap", o, "-o", out, "--max-size", 2, "--overwrite")
+    assert result.exit_code == 0, result.output
+    assert len(json.loads(out.read_text())["groups"]) == 2
 
 
 def test_group_names_wrong_length(tmp_path):
