@@ -157,6 +157,13 @@ def export_colmap_text(rec: pycolmap.Reconstruction, output: Path, overwrite: bo
     """COLMAP's text model (cameras.txt, images.txt, points3D.txt, ...) in the folder ``output``."""
     if output.exists() and not output.is_dir():
         raise GroupmatchError(f"{output} is a file: colmap-text writes a folder, choose another")
+    spaced = sorted(im.name for im in rec.images.values() if any(c.isspace() for c in im.name))
+    if spaced:
+        # COLMAP's reader takes a name up to its first space: the model would not read back
+        raise GroupmatchError(
+            f"image name {spaced[0]!r} ({len(spaced)} such) holds a space, which COLMAP's text "
+            "format cannot hold: rename the photos, or read the binary model OUT/sparse/N"
+        )
     _check_free([output / n for n in COLMAP_TEXT_FILES], overwrite)
     output.mkdir(parents=True, exist_ok=True)
     rec.write_text(str(output))

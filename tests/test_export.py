@@ -276,6 +276,28 @@ def test_errors(run_dir, tmp_path):
         export(run_dir, "nerfstudio", tmp_path / "ns", image_dir=images)
 
 
+def test_colmap_text_refuses_names_with_spaces(run_dir, tmp_path):
+    """COLMAP's text reader stops a name at its first space, so such a model would read back
+    wrong; nerfstudio's JSON holds the names as they are."""
+    rec = pycolmap.Reconstruction(run_dir / "sparse" / "0")
+    rec.images[2].name = "my photo.png"
+    spaced = tmp_path / "spaced" / "out"
+    (spaced / "sparse" / "0").mkdir(parents=True)
+    rec.write_binary(str(spaced / "sparse" / "0"))
+    with pytest.raises(GroupmatchError) as err:
+        export(spaced, "colmap-text", tmp_path / "t")
+    assert str(err.value) == (
+        "image name 'my photo.png' (1 such) holds a space, which COLMAP's text format cannot "
+        "hold: rename the photos, or read the binary model OUT/sparse/N"
+    )
+    assert not (tmp_path / "t").exists()
+    shutil.copy(tmp_path / "images" / "img02.png", tmp_path / "images" / "my photo.png")
+    data = json.loads(
+        export(spaced, "nerfstudio", tmp_path / "ns", image_dir=tmp_path / "images").read_text()
+    )
+    assert "../images/my photo.png" in [f["file_path"] for f in data["frames"]]
+
+
 def test_cli(run_dir, tmp_path):
     runner = CliRunner()
     res = runner.invoke(
