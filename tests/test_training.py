@@ -231,8 +231,36 @@ def test_homography_groups_have_exact_labels_and_tracks(tmp_path):
     )
 
 
-def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
+def test_late_trend_of_the_validation_curve():
+    from groupmatch.training.curves import late_trend, trend_message
+
+    def log(scores):  # validations every 100 steps, the last at step 1000
+        return [{"step": 1000 - 100 * k, "val": {"score": s}} for k, s in enumerate(scores)][::-1]
+
+    # the last fifth of 1000 steps holds steps 800, 900, 1000
+    rising = late_trend(log([42.0, 41.0, 40.0, 0.0]), 1000)
+    assert (rising["from"], rising["to"], rising["validations"]) == (800, 1000, 3)
+    assert rising["slope_per_1000"] == pytest.approx(10.0)
+    assert rising["change"] == pytest.approx(2.0)
+    assert rising["noise"] == pytest.approx(0.0, abs=1e-9)
+    assert rising["flat"] is False
+    level = late_trend(log([40.0, 42.0, 40.0, 99.0]), 1000)
+    assert level["change"] == pytest.approx(0.0, abs=1e-9)
+    # residuals -2/3, 4/3, -2/3 about the line at 40 2/3, one degree of freedom
+    assert level["noise"] == pytest.approx(math.sqrt(8 / 3))
+    assert level["flat"] is True
+    assert trend_message(rising) == (
+        "validation over the last fifth (steps 800-1000, 3 validations): +10.00 a 1000 steps, "
+        "+2.00 across, noise 0.00: not flat"
+    )
+    assert trend_message(level).endswith("0.00 across, noise 1.63: flat")
+    assert late_trend(log([40.0, 42.0]), 1000) is None
+    assert late_trend(log([40.0, 42.0, 40.0]), 2000) is None  # none in steps 1600-2000
+
+
+def test_training_mixes_homography_groups_and_logs_curves(tmp_path, caplog):
     import json
+    import logging
 
     import cv2
 
@@ -255,7 +283,10 @@ def test_training_mixes_homography_groups_and_logs_curves(tmp_path):
     conf["train"].update(val_every=2, val_groups={"synthetic": 2, "homography": 1})
     conf["optim"]["steps"] = 4
     path.write_text(yaml.safe_dump(conf))
-    train(path, progress=False)
+    with caplog.at_level(logging.INFO, logger="groupmatch"):
+        train(path, progress=False)
+    # validations at steps 0, 2 and 4: one in the last fifth, too few for a trend
+    assert "fewer than 3 validations in the last fifth of the steps" in caplog.text
     records = [json.loads(line) for line in (tmp_path / "h" / "log.jsonl").open()]
     val = [r for r in records if "val" in r]
     assert [r["step"] for r in val] == [0, 2, 4]  # the untrained model first

@@ -22,6 +22,47 @@ def read_log(path: Path | str) -> tuple[list[dict], list[dict]]:
     return train, val
 
 
+def late_trend(val: list[dict], steps: int, fraction: float = 0.2) -> dict | None:
+    """How the validation score moves over the last ``fraction`` of ``steps``: a least-squares
+    line through the validations there (``val`` as :func:`read_log` gives them).
+
+    None with fewer than 3 of them; else ``from``/``to`` (their first and last step),
+    ``validations``, ``slope_per_1000`` steps, ``change`` (the line's rise from ``from`` to
+    ``to``), ``noise`` (the standard deviation of the scores about the line) and ``flat``: the
+    line rises or falls by no more than that noise, so more steps would not be expected to move
+    the score by more than one validation differs from the next."""
+    start = steps * (1 - fraction)
+    late = [(r["step"], r["val"]["score"]) for r in val if r["step"] >= start]
+    if len(late) < 3:
+        return None
+    x, y = np.array(late, dtype=np.float64).T
+    slope, intercept = np.polyfit(x, y, 1)
+    residuals = y - (slope * x + intercept)
+    noise = float(np.sqrt((residuals**2).sum() / (len(x) - 2)))
+    change = float(slope * (x[-1] - x[0]))
+    return {
+        "from": int(x[0]),
+        "to": int(x[-1]),
+        "validations": len(x),
+        "slope_per_1000": float(slope * 1000),
+        "change": change,
+        "noise": noise,
+        "flat": abs(change) <= noise,
+    }
+
+
+def trend_message(trend: dict | None) -> str:
+    """One line for a :func:`late_trend` record (or its None)."""
+    if trend is None:
+        return "validation: fewer than 3 validations in the last fifth of the steps"
+    return (
+        f"validation over the last fifth (steps {trend['from']}-{trend['to']}, "
+        f"{trend['validations']} validations): {trend['slope_per_1000']:+.2f} a 1000 steps, "
+        f"{trend['change']:+.2f} across, noise {trend['noise']:.2f}: "
+        + ("flat" if trend["flat"] else "not flat")
+    )
+
+
 def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
     """Write the curves of a training log as one PNG; returns its path."""
     train, val = read_log(log_path)
@@ -48,4 +89,4 @@ def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
     return write_png(png_path, np.concatenate([top, bottom], 0))
 
 
-__all__ = ["plot_log", "read_log"]
+__all__ = ["late_trend", "plot_log", "read_log", "trend_message"]

@@ -23,6 +23,7 @@ uninterrupted run (on CPU).
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -36,7 +37,7 @@ from ..models.comatcher import MULTIVIEW_PREFIXES
 from ..models.weights import select_device
 from .batching import group_batch, load_splits
 from .config import default_config, load_config
-from .curves import plot_log
+from .curves import late_trend, plot_log, read_log, trend_message
 from .losses import comatcher_loss
 from .metrics import evaluate_groups
 from .model import build_model, forward_with_layers, set_trainable, trainable_state_dict
@@ -46,6 +47,8 @@ CHECKPOINT = "checkpoint.pt"
 EXPORT = "comatcher_mv.pt"
 BEST = "comatcher_mv_best.pt"  # the multi-view modules at the best validation score so far
 CURVES = "curves.png"
+
+logger = logging.getLogger("groupmatch")
 
 
 def lr_factor(step: int, steps: int, warmup: int, min_factor: float) -> float:
@@ -278,6 +281,8 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
         if step % tconf["checkpoint_every"] == 0 or step == end:
             save_checkpoint(ckpt_path, model, optimizer, step, rng, conf, best)
     bar.close()
+    if val_scenes and step == steps:
+        logger.info(trend_message(late_trend(read_log(log_path)[1], steps)))
     return export_weights(model, out_dir / EXPORT)
 
 
