@@ -116,6 +116,7 @@ def test_messy_folder_is_extracted_with_warnings(tmp_path, caplog):
     assert "identical to a photo.png" in reasons["copy.png"]
     assert "too small" in reasons["tiny.png"]
     assert "copy.png" in caplog.text and "truncated.png" in caplog.text
+    assert caplog.messages[-1].startswith("skipped 3 images: ")
 
 
 @pytest.mark.parametrize("content", [b"", b"garbage" * 100])

@@ -2,7 +2,7 @@
 
 Keypoints are stored in original-image pixels in COLMAP's convention (the centre of the top-left
 pixel is (0.5, 0.5)), whatever size the extractor ran at. Images already in the file are skipped,
-and unreadable images are skipped with a warning.
+and unreadable, too small or duplicate images are skipped with a warning.
 """
 
 from __future__ import annotations
@@ -199,7 +199,7 @@ def extract(
     if skipped:
         logger.warning(
             "skipped %s: %s",
-            plural(len(skipped), "unreadable image"),
+            plural(len(skipped), "image"),  # unreadable, too small, or a duplicate
             "; ".join(r for _, r in skipped),
         )
     stored = set(list_feature_names(features_path))
