@@ -7,6 +7,7 @@ cannot be read are skipped with a warning that lists them; the run goes on.
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 import cv2
@@ -19,7 +20,9 @@ MIN_SIDE = 64  # smaller images hold too few features to match
 
 
 def list_images(image_dir: Path | str) -> list[str]:
-    """Relative names of the files with an image extension below ``image_dir``, sorted."""
+    """Relative names of the files with an image extension below ``image_dir``, sorted.
+
+    Links to folders are followed (once each); hidden files and folders are left out."""
     image_dir = Path(image_dir)
     if image_dir.is_file():
         raise GroupmatchError(
@@ -27,11 +30,24 @@ def list_images(image_dir: Path | str) -> list[str]:
         )
     if not image_dir.is_dir():
         raise GroupmatchError(f"image folder {image_dir} does not exist: pass a folder of photos")
-    names = sorted(
-        p.relative_to(image_dir).as_posix()
-        for p in image_dir.rglob("*")
-        if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")
-    )
+    names = []
+    seen = set()  # real folders walked, so that a link to a folder above is not a loop
+    for root, dirs, files in os.walk(image_dir, followlinks=True):
+        real = os.path.realpath(root)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs[:] = [d for d in dirs if not d.startswith(".")]
+        rel = Path(root).relative_to(image_dir)
+        names += [
+            (rel / f).as_posix()
+            for f in files
+            if Path(f).suffix.lower() in IMAGE_EXTENSIONS
+            and not f.startswith(".")
+            and (Path(root) / f).is_file()
+        ]
+    names.sort()
     if not names:
         raise GroupmatchError(
             f"no images found in {image_dir}: expected files ending in "

@@ -95,6 +95,17 @@ def test_tiny_image_is_an_error_naming_the_file(tmp_path):
         read_image(tmp_path / "tiny.png")
 
 
+def test_listing_follows_folder_links_once_and_skips_hidden(tmp_path):
+    images, elsewhere = tmp_path / "images", tmp_path / "elsewhere"
+    (images / ".thumbnails").mkdir(parents=True)
+    elsewhere.mkdir()
+    for path in (images / "a.png", elsewhere / "b.png", images / ".thumbnails" / "c.png"):
+        cv2.imwrite(str(path), _texture(seed=1))
+    (images / "linked").symlink_to(elsewhere, target_is_directory=True)
+    (elsewhere / "loop").symlink_to(elsewhere, target_is_directory=True)  # walked once
+    assert list_images(images) == ["a.png", "linked/b.png"]
+
+
 def test_messy_folder_is_extracted_with_warnings(tmp_path, caplog):
     images = tmp_path / "images"
     (images / "nested" / "deeper").mkdir(parents=True)
