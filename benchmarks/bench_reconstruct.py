@@ -216,6 +216,10 @@ def run_groupmatch(
         "ms_per_pair": 1000
         * (summary["timings"].get("matching", 0) + summary["timings"].get("connecting", 0))
         / max(summary["pairs"], 1),
+        # the same from CPU time, which a host that takes the CPU away does not lengthen
+        "cpu_ms_per_pair": 1000
+        * sum(summary["cpu_timings"].get(s) or 0 for s in ("matching", "connecting"))
+        / max(summary["pairs"], 1),
     }
 
 
@@ -256,7 +260,7 @@ def main() -> None:
     rows = []
     header = (
         "| scene | method | registered | 3D points | track length | rot. err. median (deg) "
-        "| AUC@5 | AUC@10 | matching ms/pair | time per stage (s) |"
+        "| AUC@5 | AUC@10 | matching ms/pair (CPU) | time per stage (s) |"
     )
     print(header)
     print("|" + "---|" * 10)
@@ -302,6 +306,7 @@ def main() -> None:
                 f"| {metrics['num_points3D']} | {metrics['mean_track_length']:.2f} "
                 f"| {metrics['rot_err_median_deg']:.3f} | {metrics['auc5']:.1f} "
                 f"| {metrics['auc10']:.1f} | {result.get('ms_per_pair', float('nan')):.0f} "
+                f"({result.get('cpu_ms_per_pair', float('nan')):.0f}) "
                 f"| {stages} (total {wall:.0f}) |",
                 flush=True,
             )

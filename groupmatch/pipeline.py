@@ -527,11 +527,13 @@ def _run_stages(
 ) -> dict:
     settings = stage_settings(config.to_dict(), names)
     timings: dict[str, float] = {}
+    # CPU time of this process: Ray's workers are other processes, so none is given for them
+    cpu_timings: dict[str, float | None] | None = {} if executor.name != "ray" else None
     memory: dict[str, float | None] = {}
     counts: dict[str, int] = {}
 
-    def stage(name: str):  # records the stage's settings, its time and peak memory
-        return records.run(name, settings[name], timings, memory)
+    def stage(name: str):  # records the stage's settings, its times and peak memory
+        return records.run(name, settings[name], timings, memory, cpu_timings)
 
     if executor.name == "ray" and config.device != "cpu":
         # Ray tasks ask for no GPU, and the matchers are sent to them as they are built
@@ -678,6 +680,7 @@ def _run_stages(
         **counts,
         skipped_images=[n for n, _ in skipped],
         timings=timings,
+        cpu_timings=cpu_timings,
         peak_memory_mb=memory,
     )
     _write_summary(out_dir, summary)

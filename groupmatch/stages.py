@@ -291,11 +291,18 @@ class StageRecords:
 
     @contextmanager
     def run(
-        self, stage: str, settings: dict, timings: dict | None = None, memory: dict | None = None
+        self,
+        stage: str,
+        settings: dict,
+        timings: dict | None = None,
+        memory: dict | None = None,
+        cpu_timings: dict | None = None,
     ):
         """Around a stage: record it as started with ``settings``; at the end mark it done and
         add its time, unless it found its work already done (its files did not change).
-        ``timings[stage]`` becomes the stage's time over the runs that computed it, and
+        ``timings[stage]`` becomes the stage's wall time over the runs that computed it,
+        ``cpu_timings[stage]`` the CPU time of this process's threads over the same runs (on a
+        shared machine, the part of the wall time that the host did not take away), and
         ``memory[stage]`` the peak resident memory of this process during it (MB; None where
         the peak cannot be reset, off Linux)."""
         record = self.records.get(stage)
@@ -305,23 +312,38 @@ class StageRecords:
             or diff_configs(record["settings"], settings)
             or not all((self.out_dir / name).exists() for name in record.get("files", []))
         ):  # new, or its files removed since (a changed image list): its time starts anew
-            record = self.records[stage] = {"settings": settings, "done": False, "seconds": 0.0}
+            record = self.records[stage] = {
+                "settings": settings,
+                "done": False,
+                "seconds": 0.0,
+                "cpu_seconds": 0.0,
+            }
             self.save()
         before = _fingerprint(paths)
         measured = reset_peak_memory()
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
+
+        def add_time() -> None:
+            # a record of an earlier version has no CPU time for the time it holds: unknown
+            cpu = record.get("cpu_seconds", None if record["seconds"] else 0.0)
+            record["seconds"] = round(record["seconds"] + time.perf_counter() - start, 3)
+            if cpu is not None:
+                record["cpu_seconds"] = round(cpu + time.process_time() - cpu_start, 3)
+
         try:
             yield record
         except BaseException:
-            record["seconds"] = round(record["seconds"] + time.perf_counter() - start, 3)
+            add_time()
             self.save()
             raise
         if not record["done"] or _fingerprint(paths) != before:
-            record["seconds"] = round(record["seconds"] + time.perf_counter() - start, 3)
+            add_time()
         record["done"] = True
         record["files"] = [p.name for p in paths if p.exists()]
         self.save()
         if timings is not None:
             timings[stage] = record["seconds"]
+        if cpu_timings is not None:
+            cpu_timings[stage] = record.get("cpu_seconds")
         if memory is not None:
             memory[stage] = peak_memory_mb() if measured else None

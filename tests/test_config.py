@@ -173,3 +173,32 @@ def test_stage_records_keep_each_stage_peak_memory(tmp_path):
         touch(8)
     assert memory["features"] >= memory["overlap"] + 350  # the peak was reset between stages
     assert set(timings) == set(memory) == {"features", "overlap"}
+
+
+def test_stage_records_hold_cpu_time_apart_from_wall_time(tmp_path):
+    import time
+
+    from groupmatch.stages import StageRecords
+
+    records, timings, cpu = StageRecords(tmp_path), {}, {}
+    with records.run("features", {"x": 1}, timings, None, cpu):
+        end = time.process_time() + 0.3
+        while time.process_time() < end:  # busy: CPU time as long as the wall time
+            pass
+    with records.run("overlap", {"x": 1}, timings, None, cpu):
+        time.sleep(0.3)  # waiting, as for a host that takes the CPU away: wall time only
+    assert timings["features"] >= 0.3 and cpu["features"] >= 0.3
+    assert timings["overlap"] >= 0.3 and cpu["overlap"] < 0.1
+    # a rerun that finds the stage done keeps the times of the run that computed it
+    again = {}
+    with records.run("features", {"x": 1}, None, None, again):
+        pass
+    assert again["features"] == cpu["features"]
+    # a stage left unfinished by a version that kept no CPU time: the time it holds has none,
+    # so its total is unknown when it finishes
+    old = records.records["overlap"]
+    old["done"] = False
+    del old["cpu_seconds"]
+    with records.run("overlap", {"x": 1}, None, None, again):
+        pass
+    assert again["overlap"] is None and old["seconds"] >= 0.3

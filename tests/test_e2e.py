@@ -41,6 +41,8 @@ def test_synthetic_scene(synth_scene, tmp_path, method):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["registered"] == metrics["registered"]
     assert set(summary["timings"]) >= {"features", "matching", "verification", "mapping"}
+    assert set(summary["cpu_timings"]) == set(summary["timings"])
+    assert summary["cpu_timings"]["features"] > 0
     assert summary["pairs"] > 0
     if matcher == "comatcher":
         assert_groupwise_ran(summary, out)
