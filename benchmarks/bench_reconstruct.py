@@ -207,6 +207,9 @@ def run_groupmatch(
         if source != features_from:
             source.unlink()
     summary = reconstruct(images, out, config, progress=False)
+    cpu_times = summary.get("cpu_timings") or {}  # none of an older run, or under Ray
+    parts = [cpu_times.get(s) for s in ("matching", "connecting") if s in summary["timings"]]
+    cpu = sum(parts) if parts and None not in parts else None
     return {
         "model": out / "sparse" / "0",
         "timings": summary["timings"],
@@ -217,9 +220,7 @@ def run_groupmatch(
         * (summary["timings"].get("matching", 0) + summary["timings"].get("connecting", 0))
         / max(summary["pairs"], 1),
         # the same from CPU time, which a host that takes the CPU away does not lengthen
-        "cpu_ms_per_pair": 1000
-        * sum(summary["cpu_timings"].get(s) or 0 for s in ("matching", "connecting"))
-        / max(summary["pairs"], 1),
+        "cpu_ms_per_pair": 1000 * cpu / max(summary["pairs"], 1) if cpu is not None else None,
     }
 
 
@@ -306,7 +307,7 @@ def main() -> None:
                 f"| {metrics['num_points3D']} | {metrics['mean_track_length']:.2f} "
                 f"| {metrics['rot_err_median_deg']:.3f} | {metrics['auc5']:.1f} "
                 f"| {metrics['auc10']:.1f} | {result.get('ms_per_pair', float('nan')):.0f} "
-                f"({result.get('cpu_ms_per_pair', float('nan')):.0f}) "
+                f"({result.get('cpu_ms_per_pair') or float('nan'):.0f}) "
                 f"| {stages} (total {wall:.0f}) |",
                 flush=True,
             )
