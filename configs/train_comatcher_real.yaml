@@ -1,9 +1,11 @@
-# CoMatcher version 3: the shipped version 2 file fine-tuned on groups of real photos
-# (../shared/datasets/real, labelled from reference geometry: benchmarks/build_real_reference.py)
-# mixed with the homography and 3D synthetic groups of version 2. Starts from the shipped file
-# (model.init) rather than zero gates: its blocks already help on the synthetic sets and cost
-# what the speed criterion allows, and a fine-tune needs far fewer CPU steps than a new run.
-# Same blocks as the shipped file (layers 1-2, local Source Cross), so the cost does not change.
+# CoMatcher version 3 (the shipped file since 2026-12-21): the version 2 file fine-tuned on
+# groups of real photos (../shared/datasets/real, labelled from reference geometry:
+# benchmarks/build_real_reference.py) mixed with the homography and 3D synthetic groups of
+# version 2. Starts from version 2 (model.init) rather than zero gates: its blocks already help
+# on the synthetic sets and cost what the speed criterion allows, and a fine-tune needs far
+# fewer CPU steps than a new run. Version 2 is no longer the shipped file; put it in place with
+#   mkdir -p out/training/v2 && git show dbf6c9c:groupmatch/weights/comatcher_disk.pt > out/training/v2/comatcher_disk_v2.pt
+# Same blocks as version 2 (layers 1-2, local Source Cross), so the cost per layer is the same.
 # The best file is chosen on the real validation scenes (kangaroo, milk), never trained on.
 # Several sets are licensed for non-commercial use only (docs/MODEL_CARD.md names them).
 # Resumable: rerun the same command (checkpoints every 20 steps).
@@ -60,9 +62,9 @@ model:
   correlation: true
   train_trunk: false
   train_confidence: true
-  layers: [1, 2]                   # the shipped file's layers
+  layers: [1, 2]                   # version 2's layers
   source_window: 1
-  init: groupmatch/weights/comatcher_disk.pt
+  init: out/training/v2/comatcher_disk_v2.pt   # version 2 (the header says how to get it)
 optim:
   lr: 1.0e-4                       # half of version 2's: a fine-tune
   gate_lr_scale: 10.0

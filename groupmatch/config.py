@@ -65,10 +65,11 @@ class MatcherConfig:
     weights: str | None = None
     batch_size: int = 8
     # CoMatcher: the multi-view correlation (a source point's attention to the target where it is
-    # unsure, steered by its track mates). Off by default since 2026-12-18: the shipped blocks
-    # alone were the one setting not behind pairwise LightGlue in SfM on the real validation
-    # scenes (kangaroo +0.21, milk +0.00 AUC@5; with it -0.85, -0.59; docs/MODEL_CARD.md)
-    correlation: bool = False
+    # unsure, steered by its track mates). On with the shipped file, version 3 (fine-tuned on
+    # real photos): with it the file is ahead of LightGlue in SfM on both real validation
+    # scenes, without it 1.22 AUC@5 behind on kangaroo (docs/MODEL_CARD.md). Version 2 shipped
+    # with it off (2026-12-18 to 2026-12-21).
+    correlation: bool = True
     # CoMatcher: Target Cross (the pass's copies of the target exchange features); off, each
     # source-target pair keeps its own target features
     target_cross: bool = True

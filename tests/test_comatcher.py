@@ -865,20 +865,19 @@ def test_the_pipeline_default_loads_the_shipped_file_and_untrained_zeroes_the_ga
     from groupmatch.pipeline import make_comatcher
 
     trained = make_comatcher(load_config(None, {"device": "cpu"}))
-    # the shipped file (version 2, docs/MODEL_CARD.md): blocks in layers 1-2, the local Source
+    # the shipped file (version 3, docs/MODEL_CARD.md): blocks in layers 1-2, the local Source
     # Cross over track mates, and CoMatcher's own trained confidence heads
     acting = [i for i, b in enumerate(trained.source_cross) if b.gate.any()]
     assert acting == [1, 2] and all(trained.target_cross[i].gate.any() for i in acting)
     assert [int(trained.source_cross[i].window) for i in acting] == [1, 1]
     own, lg = trained.token_confidence[1], trained.lightglue.token_confidence[1]
     assert not torch.equal(own.token[0].weight, lg.token[0].weight)
-    # its adaptive-depth threshold, chosen on the quadruplets' tuning split (docs/MODEL_CARD.md)
-    assert trained.conf["depth_confidence"] == 0.98
-    # the blocks without the multi-view correlation, the setting not behind LightGlue on the
-    # real validation scenes; matcher.correlation turns it back on
-    assert trained.conf["correlation"] is False
-    on = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"correlation": True}}))
-    assert on.conf["correlation"] is True
+    # its adaptive-depth threshold, the highest under the cost criterion on the tuning split
+    assert trained.conf["depth_confidence"] == 0.95
+    # with the multi-view correlation, as it was trained; matcher.correlation turns it off
+    assert trained.conf["correlation"] is True
+    off = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"correlation": False}}))
+    assert off.conf["correlation"] is False
     assert trained.conf["target_cross"] is True
     off = make_comatcher(load_config(None, {"device": "cpu", "matcher": {"target_cross": False}}))
     assert off.conf["target_cross"] is False
@@ -890,7 +889,7 @@ def test_the_pipeline_default_loads_the_shipped_file_and_untrained_zeroes_the_ga
         load_config(None, {"device": "cpu", "matcher": {"weights": UNTRAINED}})
     )
     blocks = [*untrained.source_cross, *untrained.target_cross]
-    assert all(not b.gate.any() for b in blocks) and not untrained.conf["correlation"]
+    assert all(not b.gate.any() for b in blocks) and untrained.conf["correlation"]
     assert untrained.conf["depth_confidence"] == 0.95
     own, lg = untrained.token_confidence[1], untrained.lightglue.token_confidence[1]
     assert torch.equal(own.token[0].weight, lg.token[0].weight)  # LightGlue's heads
