@@ -523,3 +523,26 @@ def test_reconstruct_line_counts_in_the_singular():
     assert matched_by(summary) == "3 inside 1 group, 2 in 1 CoMatcher pass, 0 pairwise"
     summary.update(passes=2, groups=3)
     assert matched_by(summary) == "3 inside 3 groups, 2 in 2 CoMatcher passes, 0 pairwise"
+
+
+def test_train_with_a_missing_init_file_stops_before_building_data(tmp_path):
+    import yaml
+
+    config = tmp_path / "train.yaml"
+    missing = tmp_path / "v2.pt"
+    config.write_text(
+        yaml.safe_dump(
+            {
+                "data": {"root": str(tmp_path / "data")},
+                "model": {"init": str(missing)},
+                "train": {"out_dir": str(tmp_path / "run")},
+            }
+        )
+    )
+    result = run("train", "--config", config)
+    assert result.exit_code == 2
+    assert _last_line(result) == (
+        f"error: model.init: {missing} does not exist: put the file to start from there "
+        "(the config's header says how), or set model.init: null for zero gates"
+    )
+    assert not (tmp_path / "data").exists()  # checked before the (long) data build

@@ -9,9 +9,12 @@ target copies).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from torch import nn
 
+from ..errors import GroupmatchError
 from ..models.comatcher import CoMatcher
 
 MODEL_KEYS = (
@@ -25,12 +28,23 @@ MODEL_KEYS = (
 )
 
 
+def check_init(conf: dict) -> None:
+    """The file ``conf["init"]`` names exists (checked before the data is built, which can take
+    long)."""
+    if conf.get("init") and not Path(conf["init"]).is_file():
+        raise GroupmatchError(
+            f"model.init: {conf['init']} does not exist: put the file to start from there "
+            "(the config's header says how), or set model.init: null for zero gates"
+        )
+
+
 def build_model(conf: dict) -> CoMatcher:
     """CoMatcher with the pretrained DISK-LightGlue trunk and fresh (zero-gated) modules, or
     the multi-view modules of the file ``conf["init"]`` (a ``multiview_state_dict``, such as
     the shipped one; its recorded layers and depth threshold apply)."""
     model_conf = {k: conf[k] for k in MODEL_KEYS if k in conf}
     if conf.get("init"):
+        check_init(conf)
         model_conf["mv_weights"] = conf["init"]
     return CoMatcher(model_conf)
 

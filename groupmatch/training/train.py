@@ -40,7 +40,13 @@ from .config import default_config, load_config
 from .curves import late_trend, plot_log, read_log, trend_message
 from .losses import comatcher_loss
 from .metrics import evaluate_groups
-from .model import build_model, forward_with_layers, set_trainable, trainable_state_dict
+from .model import (
+    build_model,
+    check_init,
+    forward_with_layers,
+    set_trainable,
+    trainable_state_dict,
+)
 from .records import save_atomic
 
 CHECKPOINT = "checkpoint.pt"
@@ -188,6 +194,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     tconf, oconf, mconf = conf["train"], conf["optim"], conf["model"]
     out_dir = Path(tconf["out_dir"])
     ckpt_path, log_path = out_dir / CHECKPOINT, out_dir / tconf["log"]
+    check_init(mconf)
 
     train_scenes = load_splits(conf["data"], "train", progress)
     val_scenes = load_splits(conf["data"], "val", progress) if tconf["val_every"] else {}
