@@ -20,8 +20,9 @@ are stored at 1024 px at most). Methods (``--methods``):
 - ``ray``: the default once more from scratch with ``--executor ray`` (a local Ray instance):
   it must give the same model.
 
-Per run: wall time, pairs and peak resident memory of every stage; registered images, points,
-mean track length, reprojection error and models. Pose accuracy (AUC@5/10/20 of the relative
+Per run: wall time, CPU time (which a shared host taking the CPU does not lengthen), pairs and
+peak resident memory of every stage; registered images, points, mean track length, reprojection
+error and models. Pose accuracy (AUC@5/10/20 of the relative
 poses, rotation error) is against the collection's COLMAP reconstruction from every pair at 8192
 SIFT features (``out/real/<scene>/colmap``, ``benchmarks/build_real_reference.py``): pseudo
 ground truth, as MegaDepth's, which favours COLMAP's own SIFT. That reference's model numbers
@@ -94,6 +95,7 @@ def run_pipeline(scene: str, method: str, work: Path, args) -> dict:
     row = {
         "wall": time.perf_counter() - start,
         "timings": summary["timings"],
+        "cpu_timings": summary.get("cpu_timings"),  # none under Ray
         "peak_memory_mb": summary["peak_memory_mb"],
         "pairs": summary["pairs"],
         "groups": summary.get("groups"),
@@ -103,6 +105,17 @@ def run_pipeline(scene: str, method: str, work: Path, args) -> dict:
     if method == "lightglue":
         row["same_pairs"] = _pairs(out) == _pairs(work / "default")
     return row
+
+
+def cpu_timings(row: dict) -> dict | None:
+    """The row's CPU seconds per stage; for a pipeline row kept before they were recorded, its
+    run's ``summary.json`` (none where that run predates CPU times)."""
+    if "cpu_timings" in row or not row.get("model"):
+        return row.get("cpu_timings")
+    summary = Path(row["model"]).parents[1] / "summary.json"
+    if not summary.is_file():
+        return None
+    return json.loads(summary.read_text()).get("cpu_timings")
 
 
 def _pairs(out: Path) -> set:
@@ -116,13 +129,14 @@ def run_colmap(scene: str, work: Path, args) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     database, images = out / "database.db", REAL / scene / "images"
-    timings, memory = {}, {}
+    timings, cpu, memory = {}, {}, {}
 
     def step(name, fn):
         reset_peak_memory()
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()  # the process's threads, pycolmap's too
         result = fn()
         timings[name], memory[name] = round(time.perf_counter() - t, 3), peak_memory_mb()
+        cpu[name] = round(time.process_time() - c, 3)
         return result
 
     extraction = pycolmap.FeatureExtractionOptions()
@@ -154,6 +168,7 @@ def run_colmap(scene: str, work: Path, args) -> dict:
     return {
         "wall": sum(timings.values()),
         "timings": timings,
+        "cpu_timings": cpu,
         "peak_memory_mb": memory,
         "pairs": len(_pairs(work / "default")),
         "model": str(out / "sparse" / str(best)) if best is not None else None,
@@ -249,11 +264,13 @@ def main() -> None:
     print(
         "| scene | method | registered | points | track length | reproj. (px) | models "
         "| pairs | AUC@5 | AUC@10 | AUC@20 | rot. err. median (deg) | time per stage (s) "
-        "| peak memory per stage (MB) | wall (s) |"
+        "| CPU per stage (s) | peak memory per stage (MB) | wall (s) |"
     )
-    print("|" + "---|" * 15)
+    print("|" + "---|" * 16)
     for scene, method, row, m in rows:
         times = ", ".join(f"{k} {v:.0f}" for k, v in row.get("timings", {}).items() if v)
+        cpu = cpu_timings(row)
+        cpu = ", ".join(f"{k} {v:.0f}" for k, v in cpu.items() if v) if cpu else "-"
         mem = row.get("peak_memory_mb")
         mem = ", ".join(f"{k} {v:.0f}" for k, v in mem.items() if v) if isinstance(mem, dict) \
             else (f"{mem:.0f} (all steps)" if mem else "-")  # fmt: skip
@@ -264,7 +281,7 @@ def main() -> None:
             f"| {scene} | {method} | {m.get('registered', 0)}/{total} "
             f"| {m.get('num_points3D', 0)} | {m.get('mean_track_length', 0):.2f} "
             f"| {m.get('mean_reproj_error', 0):.2f} | {row.get('num_models', '-')} "
-            f"| {row.get('pairs', '-')} | {' | '.join(auc)} | {rot} | {times} | {mem} "
+            f"| {row.get('pairs', '-')} | {' | '.join(auc)} | {rot} | {times} | {cpu} | {mem} "
             f"| {row.get('wall', sum(row.get('timings', {}).values())):.0f} |"
         )
         if row.get("same_pairs") is False:
