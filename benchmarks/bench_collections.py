@@ -22,10 +22,10 @@ are stored at 1024 px at most). Methods (``--methods``):
 
 Per run: wall time, CPU time (which a shared host taking the CPU does not lengthen), pairs and
 peak resident memory of every stage; registered images, points, mean track length, reprojection
-error and models. Pose accuracy (AUC@5/10/20 of the relative
-poses, rotation error) is against the collection's COLMAP reconstruction from every pair at 8192
-SIFT features (``out/real/<scene>/colmap``, ``benchmarks/build_real_reference.py``): pseudo
-ground truth, as MegaDepth's, which favours COLMAP's own SIFT. That reference's model numbers
+error and models. Pose accuracy (AUC@5/10/20 of the relative poses, rotation error) is
+against the collection's COLMAP reconstruction from every pair at 8192 SIFT features
+(``out/real/<scene>/colmap``, ``benchmarks/build_real_reference.py``): pseudo ground truth, as
+MegaDepth's, which favours COLMAP's own SIFT. That reference's model numbers
 and peak memory (the log ``out/real/<scene>.mem.log``) are printed beside it, not its times: it
 was built while other work shared the machine.
 
@@ -116,6 +116,11 @@ def cpu_timings(row: dict) -> dict | None:
     if not summary.is_file():
         return None
     return json.loads(summary.read_text()).get("cpu_timings")
+
+
+def per_stage(values: dict) -> str:
+    """``stage value, ...`` of the stages with a value, rounded."""
+    return ", ".join(f"{k} {v:.0f}" for k, v in values.items() if v)
 
 
 def _pairs(out: Path) -> set:
@@ -268,11 +273,10 @@ def main() -> None:
     )
     print("|" + "---|" * 16)
     for scene, method, row, m in rows:
-        times = ", ".join(f"{k} {v:.0f}" for k, v in row.get("timings", {}).items() if v)
-        cpu = cpu_timings(row)
-        cpu = ", ".join(f"{k} {v:.0f}" for k, v in cpu.items() if v) if cpu else "-"
+        times = per_stage(row.get("timings", {}))
+        cpu = per_stage(cpu_timings(row) or {}) or "-"
         mem = row.get("peak_memory_mb")
-        mem = ", ".join(f"{k} {v:.0f}" for k, v in mem.items() if v) if isinstance(mem, dict) \
+        mem = per_stage(mem) if isinstance(mem, dict) \
             else (f"{mem:.0f} (all steps)" if mem else "-")  # fmt: skip
         auc = [f"{m[k]:.1f}" if k in m else "-" for k in ("auc5", "auc10", "auc20")]
         rot = f"{m['rot_err_median_deg']:.2f}" if "rot_err_median_deg" in m else "-"
