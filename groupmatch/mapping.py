@@ -1,6 +1,7 @@
 """The mapping stage: COLMAP's incremental mapper on the database, every model written.
 
-Models go to ``sparse/0``, ``sparse/1``, ... by decreasing number of registered images.
+Models go to ``sparse/0``, ``sparse/1``, ... by decreasing number of registered images; no two
+incremental models hold the same image.
 """
 
 from __future__ import annotations
@@ -52,6 +53,52 @@ def global_options(
 MAPPERS = ("incremental", "global")
 
 
+def separate_models(names: list[str], map_images, min_size: int) -> list:
+    """Models one at a time, each mapped from the images that no earlier model registered.
+
+    ``map_images(names)`` maps those images alone and returns ``(model, registered names)``, or
+    None when it finds no model. COLMAP's own loop starts each further model from any pair not
+    yet tried and lets it share up to ``max_model_overlap`` (20) images with the others: on 135
+    internet photos it built 49 more models of 10-23 images after the first, most of them of
+    its images again (14 new images in all), in 26 of the stage's 69 minutes. Here the first
+    model is the same, and the later ones hold only images that no other model holds.
+    """
+    remaining, models = list(names), []
+    while len(remaining) >= max(2, min_size):
+        found = map_images(remaining)
+        if found is None or not found[1]:
+            break
+        model, registered = found
+        # COLMAP keeps the first model of each run whatever its size; a later one of fewer than
+        # min_size images is dropped here, as COLMAP's own loop drops it, and its images with it
+        if not models or len(registered) >= min_size:
+            models.append(model)
+        remaining = [name for name in remaining if name not in registered]
+    return models
+
+
+def incremental_models(
+    database_path: Path, image_dir: Path, out: Path, opts: pycolmap.IncrementalPipelineOptions
+) -> list[pycolmap.Reconstruction]:
+    """COLMAP's incremental mapper, one model at a time (:func:`separate_models`)."""
+    with pycolmap.Database.open(str(database_path)) as db:
+        names = sorted(image.name for image in db.read_all_images())
+    opts.max_num_models = 1
+    tries = iter(range(len(names)))
+
+    def map_images(remaining: list[str]):
+        opts.image_names = remaining
+        folder = out / str(next(tries))
+        folder.mkdir(parents=True)
+        found = pycolmap.incremental_mapping(database_path, image_dir, folder, opts)
+        if not found:
+            return None
+        model = max(found.values(), key=lambda r: r.num_reg_images())
+        return model, {model.images[i].name for i in model.reg_image_ids()}
+
+    return separate_models(names, map_images, opts.min_model_size)
+
+
 def reconstruct(
     database_path: Path,
     image_dir: Path,
@@ -64,8 +111,9 @@ def reconstruct(
 ) -> list[pycolmap.Reconstruction]:
     """Run the mapper and write the models, largest first, to ``sparse_dir/<k>`` (binary).
 
-    ``incremental`` is COLMAP's mapper; ``global`` is GLOMAP's (pycolmap.global_mapping), faster
-    on large collections. A known camera stays fixed in the incremental mapper. ``num_threads``
+    ``incremental`` is COLMAP's mapper, one model at a time (:func:`separate_models`);
+    ``global`` is GLOMAP's (pycolmap.global_mapping), faster on large collections. A known camera
+    stays fixed in the incremental mapper. ``num_threads``
     1 makes runs reproducible (see :func:`mapper_options`), -1 uses every core.
     """
     tmp = sparse_dir.with_name(sparse_dir.name + ".tmp")
@@ -73,11 +121,11 @@ def reconstruct(
     tmp.mkdir(parents=True)
     if mapper == "global":
         opts = global_options(num_images, seed, num_threads)
-        models = pycolmap.global_mapping(database_path, image_dir, tmp / "raw", opts)
+        models = list(pycolmap.global_mapping(database_path, image_dir, tmp / "raw", opts).values())
     else:
         opts = mapper_options(num_images, seed, fix_intrinsics, num_threads)
-        models = pycolmap.incremental_mapping(database_path, image_dir, tmp / "raw", opts)
-    ranked = sorted(models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
+        models = incremental_models(database_path, image_dir, tmp / "raw", opts)
+    ranked = sorted(models, key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
     for k, rec in enumerate(ranked):
         (tmp / str(k)).mkdir()
         rec.write_binary(str(tmp / str(k)))

@@ -7,6 +7,7 @@ import shutil
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 
 import groupmatch
@@ -70,8 +71,12 @@ def test_unrelated_parts_give_several_models(tmp_path, two_scenes):
     summary = groupmatch.reconstruct(two_scenes, tmp_path / "out", _config(), progress=False)
     assert summary["num_models"] >= 2, summary
     assert sum(summary["models"]) >= 10
+    seen = set()
     for k in range(summary["num_models"]):
-        assert (tmp_path / "out" / "sparse" / str(k) / "images.bin").exists()
+        model = pycolmap.Reconstruction(tmp_path / "out" / "sparse" / str(k))
+        names = {model.images[i].name for i in model.reg_image_ids()}
+        assert not names & seen, k  # each model holds images no other model holds
+        seen |= names
     written = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert written["models"] == summary["models"]
     assert _snapshot(two_scenes) == before  # the input folder is never written to
