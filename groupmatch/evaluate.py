@@ -137,6 +137,7 @@ def evaluate(model_dir: Path | str, gt_dir: Path | str) -> dict:
 
     Keys: ``registered``, ``total`` (images of the ground truth), ``num_points3D``,
     ``mean_track_length``, ``mean_reproj_error``, ``rot_err_median_deg``, ``rot_err_max_deg``,
+    ``rot_err_above_30deg`` (how many registered images are that far off: misplaced, not noisy),
     ``center_err_median`` (relative to the spread of the true centres), ``auc5``, ``auc10``,
     ``auc20`` (percent). Rotation and centre errors are over the registered images after a
     similarity alignment by camera centres; unregistered images count as failures in the AUC.
@@ -174,6 +175,7 @@ def evaluate(model_dir: Path | str, gt_dir: Path | str) -> dict:
     stats.update(
         rot_err_median_deg=float(np.median(rot_err)),
         rot_err_max_deg=float(np.max(rot_err)),
+        rot_err_above_30deg=int(np.sum(rot_err > 30)) if np.isfinite(rot_err).all() else None,
         center_err_median=float(np.median(center_err)),
         auc5=aucs[0],
         auc10=aucs[1],

@@ -307,10 +307,12 @@ def evaluate(model, gt, as_json):
         safe = {k: finite_or_none(v) if isinstance(v, float) else v for k, v in metrics.items()}
         click.echo(json.dumps(safe, indent=2, allow_nan=False))
         return
+    far_off = metrics["rot_err_above_30deg"]
     click.echo(
         f"registered {metrics['registered']}/{metrics['total']}, "
         f"rotation error median {metrics['rot_err_median_deg']:.3f} deg "
-        f"(max {metrics['rot_err_max_deg']:.3f}), "
+        f"(max {metrics['rot_err_max_deg']:.3f}; above 30: "
+        f"{'-' if far_off is None else far_off}), "
         f"centre error {metrics['center_err_median']:.4f}, "
         f"AUC@5/10/20 {metrics['auc5']:.1f}/{metrics['auc10']:.1f}/{metrics['auc20']:.1f}"
     )

@@ -72,6 +72,25 @@ def test_evaluate_counts_missing_images_as_failures(fountain, tmp_path):
     assert m["auc5"] == pytest.approx(45 / 55 * 100, abs=0.1)
 
 
+def test_evaluate_counts_images_placed_far_off(fountain, tmp_path):
+    # three cameras turned half round about their own centre: 180 degrees off, the rest exact
+    rec = pycolmap.Reconstruction(str(fountain / "gt"))
+    half_turn = pycolmap.Rotation3d(np.array([0.0, 1.0, 0.0, 0.0]))  # (x, y, z, w): about y
+    for name in ("0002.jpg", "0005.jpg", "0008.jpg"):
+        frame = rec.frames[rec.find_image_with_name(name).frame_id]
+        pose = frame.rig_from_world
+        rotation = half_turn * pose.rotation
+        centre = -(pose.rotation.inverse() * pose.translation)
+        frame.rig_from_world = pycolmap.Rigid3d(rotation, -(rotation * centre))
+    (tmp_path / "model").mkdir()
+    rec.write_text(str(tmp_path / "model"))
+    m = evaluate(tmp_path / "model", fountain / "gt")
+    assert m["rot_err_above_30deg"] == 3
+    assert m["rot_err_max_deg"] == pytest.approx(180.0, abs=1e-3)
+    assert m["rot_err_median_deg"] < 1e-3
+    assert evaluate(fountain / "gt", fountain / "gt")["rot_err_above_30deg"] == 0
+
+
 def test_evaluate_bad_paths(tmp_path, fountain):
     with pytest.raises(GroupmatchError, match="is not a folder"):
         evaluate(tmp_path / "nope", fountain / "gt")
