@@ -161,6 +161,7 @@ def evaluate(model_dir: Path | str, gt_dir: Path | str) -> dict:
 
     rot_err = center_err = np.array([np.inf])
     if len(common) >= 3:
+        pycolmap.set_random_seed(0)  # the alignment's RANSAC: the same numbers on every call
         sim = pycolmap.align_reconstructions_via_proj_centers(model, gt, 0.1 * spread)
         if sim is None:  # a loose threshold still aligns a poor model, so it gets scored
             sim = pycolmap.align_reconstructions_via_proj_centers(model, gt, 10 * spread)

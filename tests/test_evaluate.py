@@ -91,6 +91,30 @@ def test_evaluate_counts_images_placed_far_off(fountain, tmp_path):
     assert evaluate(fountain / "gt", fountain / "gt")["rot_err_above_30deg"] == 0
 
 
+def test_evaluate_gives_the_same_numbers_on_every_call(fountain, tmp_path):
+    # noisy centres (every third image far off) make the alignment's RANSAC matter: before its
+    # seed was set, consecutive calls in one process gave a median of 7.9 or 17.2 degrees
+    rec = pycolmap.Reconstruction(str(fountain / "gt"))
+    rng = np.random.default_rng(0)
+    for k, frame in enumerate(rec.frames.values()):
+        pose = frame.rig_from_world
+        noise = rng.normal(scale=0.3 if k % 3 else 2.0, size=3)
+        centre = -(pose.rotation.inverse() * pose.translation) + noise
+        q = rng.normal(size=4) * 0.02 + np.array([0, 0, 0, 1.0])
+        rotation = pycolmap.Rotation3d(q / np.linalg.norm(q)) * pose.rotation
+        frame.rig_from_world = pycolmap.Rigid3d(rotation, -(rotation * centre))
+    (tmp_path / "model").mkdir()
+    rec.write_text(str(tmp_path / "model"))
+
+    def numbers():  # nan (no 3D points here) is not equal to itself
+        return {k: v for k, v in evaluate(tmp_path / "model", fountain / "gt").items() if v == v}
+
+    first = numbers()
+    assert first["rot_err_median_deg"] > 1
+    for _ in range(3):
+        assert numbers() == first
+
+
 def test_evaluate_bad_paths(tmp_path, fountain):
     with pytest.raises(GroupmatchError, match="is not a folder"):
         evaluate(tmp_path / "nope", fountain / "gt")
