@@ -18,7 +18,9 @@ are stored at 1024 px at most). Methods (``--methods``):
   matcher on the default's ``pairs.txt`` (the same pair budget) and incremental mapping with the
   pipeline's mapper options;
 - ``ray``: the default once more from scratch with ``--executor ray`` (a local Ray instance):
-  it must give the same model.
+  it must give the same model;
+- ``default-global``, ``lightglue-global``: that run's database mapped again with
+  ``--mapper global`` (GLOMAP), the mapping step alone.
 
 Per run: wall time, CPU time (which a shared host taking the CPU does not lengthen), pairs and
 peak resident memory of every stage; registered images, points, mean track length, reprojection
@@ -52,6 +54,7 @@ from groupmatch.colmap_db import verified_pairs
 from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate
 from groupmatch.mapping import mapper_options, model_stats
+from groupmatch.mapping import reconstruct as map_database
 from groupmatch.pipeline import reconstruct, start_from_features
 from groupmatch.reference import REFERENCE, read_reference
 from groupmatch.stages import peak_memory_mb, reset_peak_memory
@@ -60,7 +63,7 @@ ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "datasets" / "real"
 CACHE = ROOT / "out" / "real"  # build_real_reference.py's references
 PER_IMAGE = {"south-building": False, "statue-of-liberty": True}
-METHODS = ("default", "lightglue", "colmap", "ray")
+METHODS = ("default", "lightglue", "colmap", "ray", "default-global", "lightglue-global")
 
 
 def photo_names(scene: str, first: int | None) -> list[str]:
@@ -93,7 +96,7 @@ def run_pipeline(scene: str, method: str, work: Path, args) -> dict:
     start = time.perf_counter()
     summary = reconstruct(REAL / scene / "images", out, config, progress=False)
     row = {
-        "wall": time.perf_counter() - start,
+        "wall": time.perf_counter() - start,  # this call's: a resumed run's is only its part
         "timings": summary["timings"],
         "cpu_timings": summary.get("cpu_timings"),  # none under Ray
         "peak_memory_mb": summary["peak_memory_mb"],
@@ -116,6 +119,13 @@ def cpu_timings(row: dict) -> dict | None:
     if not summary.is_file():
         return None
     return json.loads(summary.read_text()).get("cpu_timings")
+
+
+def total_time(row: dict) -> float:
+    """The sum of the row's stage times (those of an interrupted and resumed run add up over
+    its calls, where the row's ``wall`` is the last call's alone)."""
+    timings = row.get("timings") or {}
+    return sum(timings.values()) if timings else row.get("wall", float("nan"))
 
 
 def per_stage(values: dict) -> str:
@@ -181,6 +191,29 @@ def run_colmap(scene: str, work: Path, args) -> dict:
     }
 
 
+def run_global(scene: str, method: str, work: Path, args) -> dict:
+    """A kept run's database (``method`` without ``-global``) mapped again by GLOMAP."""
+    source, out = work / method.removesuffix("-global"), work / method
+    if not (source / "database.db").is_file():
+        raise SystemExit(f"{source / 'database.db'}: run --methods {source.name} first")
+    reset_peak_memory()
+    t, c = time.perf_counter(), time.process_time()
+    models = map_database(
+        source / "database.db", REAL / scene / "images", out / "sparse",
+        len(photo_names(scene, args.first)), mapper="global",
+    )  # fmt: skip
+    wall, cpu = round(time.perf_counter() - t, 3), round(time.process_time() - c, 3)
+    return {
+        "wall": wall,
+        "timings": {"mapping": wall},
+        "cpu_timings": {"mapping": cpu},
+        "peak_memory_mb": {"mapping": peak_memory_mb()},
+        "pairs": len(_pairs(source)),
+        "model": str(out / "sparse" / "0") if models else None,
+        "num_models": len(models),
+    }
+
+
 def reference(scene: str) -> tuple[Path | None, dict | None]:
     """The reference model folder (the largest model of the COLMAP run from every pair) and that
     run's own cost, when build_real_reference.py made it."""
@@ -236,6 +269,8 @@ def main() -> None:
             else:
                 if method == "colmap":
                     row = run_colmap(scene, work, args)
+                elif method.endswith("-global"):
+                    row = run_global(scene, method, work, args)
                 else:
                     row = run_pipeline(scene, method, work, args)
                 path.write_text(json.dumps(row, indent=1))
@@ -268,10 +303,11 @@ def main() -> None:
     )
     print(
         "| scene | method | registered | points | track length | reproj. (px) | models "
-        "| pairs | AUC@5 | AUC@10 | AUC@20 | rot. err. median (deg) | time per stage (s) "
-        "| CPU per stage (s) | peak memory per stage (MB) | wall (s) |"
+        "| pairs | AUC@5 | AUC@10 | AUC@20 | rot. err. median (deg) | images above 30 deg "
+        "| time per stage (s) "
+        "| CPU per stage (s) | peak memory per stage (MB) | stages, total (s) |"
     )
-    print("|" + "---|" * 16)
+    print("|" + "---|" * 17)
     for scene, method, row, m in rows:
         times = per_stage(row.get("timings", {}))
         cpu = per_stage(cpu_timings(row) or {}) or "-"
@@ -280,13 +316,16 @@ def main() -> None:
             else (f"{mem:.0f} (all steps)" if mem else "-")  # fmt: skip
         auc = [f"{m[k]:.1f}" if k in m else "-" for k in ("auc5", "auc10", "auc20")]
         rot = f"{m['rot_err_median_deg']:.2f}" if "rot_err_median_deg" in m else "-"
+        far = m.get("rot_err_above_30deg")
+        far = "-" if far is None else far
         total = m.get("total", "?")
         print(
             f"| {scene} | {method} | {m.get('registered', 0)}/{total} "
             f"| {m.get('num_points3D', 0)} | {m.get('mean_track_length', 0):.2f} "
             f"| {m.get('mean_reproj_error', 0):.2f} | {row.get('num_models', '-')} "
-            f"| {row.get('pairs', '-')} | {' | '.join(auc)} | {rot} | {times} | {cpu} | {mem} "
-            f"| {row.get('wall', sum(row.get('timings', {}).values())):.0f} |"
+            f"| {row.get('pairs', '-')} | {' | '.join(auc)} | {rot} | {far} | {times} | {cpu} "
+            f"| {mem} "
+            f"| {total_time(row):.0f} |"
         )
         if row.get("same_pairs") is False:
             print(f"  (!) {scene} {method}: pairs.txt differs from the default's")

@@ -113,8 +113,8 @@ def reconstruct(
 
     ``incremental`` is COLMAP's mapper, one model at a time (:func:`separate_models`);
     ``global`` is GLOMAP's (pycolmap.global_mapping), faster on large collections. A known camera
-    stays fixed in the incremental mapper. ``num_threads``
-    1 makes runs reproducible (see :func:`mapper_options`), -1 uses every core.
+    stays fixed in the incremental mapper. ``num_threads`` 1 makes runs reproducible (see
+    :func:`mapper_options`), -1 uses every core.
     """
     tmp = sparse_dir.with_name(sparse_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
