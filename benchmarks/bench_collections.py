@@ -138,6 +138,16 @@ def _pairs(out: Path) -> set:
     return {tuple(sorted(line.split())) for line in lines if line.strip()}
 
 
+def timed(name: str, fn, timings: dict, cpu: dict, memory: dict):
+    """``fn()``, its wall time, CPU time and peak memory put under ``name``."""
+    reset_peak_memory()
+    t, c = time.perf_counter(), time.process_time()  # the process's threads, pycolmap's too
+    result = fn()
+    timings[name], memory[name] = round(time.perf_counter() - t, 3), peak_memory_mb()
+    cpu[name] = round(time.process_time() - c, 3)
+    return result
+
+
 def run_colmap(scene: str, work: Path, args) -> dict:
     """COLMAP's SIFT pipeline on the default's pairs.txt, each step's time and peak memory."""
     out = work / "colmap"
@@ -147,12 +157,7 @@ def run_colmap(scene: str, work: Path, args) -> dict:
     timings, cpu, memory = {}, {}, {}
 
     def step(name, fn):
-        reset_peak_memory()
-        t, c = time.perf_counter(), time.process_time()  # the process's threads, pycolmap's too
-        result = fn()
-        timings[name], memory[name] = round(time.perf_counter() - t, 3), peak_memory_mb()
-        cpu[name] = round(time.process_time() - c, 3)
-        return result
+        return timed(name, fn, timings, cpu, memory)
 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = args.resize_max
@@ -196,18 +201,20 @@ def run_global(scene: str, method: str, work: Path, args) -> dict:
     source, out = work / method.removesuffix("-global"), work / method
     if not (source / "database.db").is_file():
         raise SystemExit(f"{source / 'database.db'}: run --methods {source.name} first")
-    reset_peak_memory()
-    t, c = time.perf_counter(), time.process_time()
-    models = map_database(
-        source / "database.db", REAL / scene / "images", out / "sparse",
-        len(photo_names(scene, args.first)), mapper="global",
+    timings, cpu, memory = {}, {}, {}
+    models = timed(
+        "mapping",
+        lambda: map_database(
+            source / "database.db", REAL / scene / "images", out / "sparse",
+            len(photo_names(scene, args.first)), mapper="global",
+        ),
+        timings, cpu, memory,
     )  # fmt: skip
-    wall, cpu = round(time.perf_counter() - t, 3), round(time.process_time() - c, 3)
     return {
-        "wall": wall,
-        "timings": {"mapping": wall},
-        "cpu_timings": {"mapping": cpu},
-        "peak_memory_mb": {"mapping": peak_memory_mb()},
+        "wall": timings["mapping"],
+        "timings": timings,
+        "cpu_timings": cpu,
+        "peak_memory_mb": memory,
         "pairs": len(_pairs(source)),
         "model": str(out / "sparse" / "0") if models else None,
         "num_models": len(models),
