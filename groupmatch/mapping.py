@@ -6,6 +6,7 @@ incremental models hold the same image.
 
 from __future__ import annotations
 
+import itertools
 import os
 import shutil
 from pathlib import Path
@@ -84,7 +85,7 @@ def incremental_models(
     with pycolmap.Database.open(str(database_path)) as db:
         names = sorted(image.name for image in db.read_all_images())
     opts.max_num_models = 1
-    tries = iter(range(len(names)))
+    tries = itertools.count()  # a folder per call
 
     def map_images(remaining: list[str]):
         opts.image_names = remaining

@@ -55,6 +55,21 @@ def _similar_copy(gt_dir, out_dir, drop=None):
     return out_dir
 
 
+def _moved_copy(gt_dir, out_dir, move):
+    """The ground truth with each frame's pose replaced: ``move(k, name, rotation, centre)``
+    gives the new world-to-camera rotation and camera centre of the k-th frame."""
+    rec = pycolmap.Reconstruction(str(gt_dir))
+    for k, frame in enumerate(rec.frames.values()):
+        pose = frame.rig_from_world
+        name = rec.images[next(iter(frame.image_ids)).id].name
+        centre = -(pose.rotation.inverse() * pose.translation)
+        rotation, centre = move(k, name, pose.rotation, centre)
+        frame.rig_from_world = pycolmap.Rigid3d(rotation, -(rotation * centre))
+    out_dir.mkdir()
+    rec.write_text(str(out_dir))
+    return out_dir
+
+
 def test_evaluate_is_invariant_to_similarity(fountain, tmp_path):
     model = _similar_copy(fountain / "gt", tmp_path / "model")
     m = evaluate(model, fountain / "gt")
@@ -74,17 +89,14 @@ def test_evaluate_counts_missing_images_as_failures(fountain, tmp_path):
 
 def test_evaluate_counts_images_placed_far_off(fountain, tmp_path):
     # three cameras turned half round about their own centre: 180 degrees off, the rest exact
-    rec = pycolmap.Reconstruction(str(fountain / "gt"))
     half_turn = pycolmap.Rotation3d(np.array([0.0, 1.0, 0.0, 0.0]))  # (x, y, z, w): about y
-    for name in ("0002.jpg", "0005.jpg", "0008.jpg"):
-        frame = rec.frames[rec.find_image_with_name(name).frame_id]
-        pose = frame.rig_from_world
-        rotation = half_turn * pose.rotation
-        centre = -(pose.rotation.inverse() * pose.translation)
-        frame.rig_from_world = pycolmap.Rigid3d(rotation, -(rotation * centre))
-    (tmp_path / "model").mkdir()
-    rec.write_text(str(tmp_path / "model"))
-    m = evaluate(tmp_path / "model", fountain / "gt")
+    turned = {"0002.jpg", "0005.jpg", "0008.jpg"}
+
+    def move(k, name, rotation, centre):
+        return (half_turn * rotation if name in turned else rotation), centre
+
+    model = _moved_copy(fountain / "gt", tmp_path / "model", move)
+    m = evaluate(model, fountain / "gt")
     assert m["rot_err_above_30deg"] == 3
     assert m["rot_err_max_deg"] == pytest.approx(180.0, abs=1e-3)
     assert m["rot_err_median_deg"] < 1e-3
@@ -94,20 +106,17 @@ def test_evaluate_counts_images_placed_far_off(fountain, tmp_path):
 def test_evaluate_gives_the_same_numbers_on_every_call(fountain, tmp_path):
     # noisy centres (every third image far off) make the alignment's RANSAC matter: before its
     # seed was set, consecutive calls in one process gave a median of 7.9 or 17.2 degrees
-    rec = pycolmap.Reconstruction(str(fountain / "gt"))
     rng = np.random.default_rng(0)
-    for k, frame in enumerate(rec.frames.values()):
-        pose = frame.rig_from_world
+
+    def move(k, name, rotation, centre):
         noise = rng.normal(scale=0.3 if k % 3 else 2.0, size=3)
-        centre = -(pose.rotation.inverse() * pose.translation) + noise
         q = rng.normal(size=4) * 0.02 + np.array([0, 0, 0, 1.0])
-        rotation = pycolmap.Rotation3d(q / np.linalg.norm(q)) * pose.rotation
-        frame.rig_from_world = pycolmap.Rigid3d(rotation, -(rotation * centre))
-    (tmp_path / "model").mkdir()
-    rec.write_text(str(tmp_path / "model"))
+        return pycolmap.Rotation3d(q / np.linalg.norm(q)) * rotation, centre + noise
+
+    model = _moved_copy(fountain / "gt", tmp_path / "model", move)
 
     def numbers():  # nan (no 3D points here) is not equal to itself
-        return {k: v for k, v in evaluate(tmp_path / "model", fountain / "gt").items() if v == v}
+        return {k: v for k, v in evaluate(model, fountain / "gt").items() if v == v}
 
     first = numbers()
     assert first["rot_err_median_deg"] > 1
