@@ -52,7 +52,7 @@ import pycolmap
 
 from groupmatch.colmap_db import verified_pairs
 from groupmatch.config import load_config
-from groupmatch.evaluate import evaluate
+from groupmatch.evaluate import evaluate, poses, vector_angle_deg
 from groupmatch.mapping import mapper_options, model_stats
 from groupmatch.mapping import reconstruct as map_database
 from groupmatch.pipeline import reconstruct, start_from_features
@@ -64,6 +64,7 @@ REAL = ROOT.parent / "shared" / "datasets" / "real"
 CACHE = ROOT / "out" / "real"  # build_real_reference.py's references
 PER_IMAGE = {"south-building": False, "statue-of-liberty": True}
 METHODS = ("default", "lightglue", "colmap", "ray", "default-global", "lightglue-global")
+DISK_DATABASES = ("default", "lightglue", "ray")  # the methods that build a DISK database
 
 
 def photo_names(scene: str, first: int | None) -> list[str]:
@@ -254,6 +255,27 @@ def metrics_of(row: dict, gt: Path | None, total: int) -> dict:
     return evaluate(row["model"], gt)
 
 
+def opposite_views(database: Path, gt: Path, photos: set[str]) -> str:
+    """How the verified pairs (15+ inliers) of ``database`` split between photos seen from the
+    same side of the subject and photos whose reference viewing directions are over 90 degrees
+    apart (symmetric look-alikes: such a pair can only be a false match), over all pairs and
+    over the pairs of ``photos``."""
+    R = poses(pycolmap.Reconstruction(str(gt)))[0]
+    split = {"all": ([], []), "of those": ([], [])}
+    for (a, b), k in verified_pairs(database, 15).items():
+        if a in R and b in R:
+            far = bool(vector_angle_deg(R[a][2], R[b][2]) > 90)  # row 2: viewing direction
+            split["all"][far].append(k)
+            if a in photos or b in photos:
+                split["of those"][far].append(k)
+    (_, opposite), (near, far) = split["all"], split["of those"]
+    return (
+        f"{len(opposite)} opposite-view pairs (median {np.median(opposite or [0]):.0f} inliers); "
+        f"pairs of those photos: {len(far)} opposite with {sum(far)} inliers, {len(near)} "
+        f"same-side with {sum(near)} ({sum(far) / max(1, sum(near)):.2f})"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", nargs="+", default=list(PER_IMAGE), choices=list(PER_IMAGE))
@@ -263,7 +285,7 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench_collections")
     parser.add_argument("--first", type=int, help="a smoke run on the first N photos only")
     args = parser.parse_args()
-    rows, recalls = [], []
+    rows, recalls, sides = [], [], []
     for scene in args.scenes:
         work = args.work / (f"{scene}-first{args.first}" if args.first else scene)
         work.mkdir(parents=True, exist_ok=True)
@@ -284,6 +306,13 @@ def main() -> None:
             if method in args.methods:
                 total = len(photo_names(scene, args.first))
                 rows.append((scene, method, row, metrics_of(row, gt, total)))
+        disk = [(mt, m) for sc, mt, _, m in rows if sc == scene and mt in DISK_DATABASES]
+        if gt is not None and disk:
+            off = set().union(*(m.get("images_above_30deg") or [] for _, m in disk))
+            sides.append(f"{scene}: {len(off)} photos a DISK model turns > 30 deg off")
+            for method, _ in disk:
+                report = opposite_views(work / method / "database.db", gt, off)
+                sides.append(f"{scene} {method}: {report}")
         if ref_cost:
             rows.append((scene, "COLMAP, every pair (the reference)", ref_cost, ref_cost))
             # COLMAP's own minimum of 15 inliers for a verified pair
@@ -338,6 +367,7 @@ def main() -> None:
             print(f"  (!) {scene} {method}: pairs.txt differs from the default's")
     print()
     print("\n".join(recalls))
+    print("\n".join(sides))
 
 
 if __name__ == "__main__":

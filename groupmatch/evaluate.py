@@ -137,7 +137,8 @@ def evaluate(model_dir: Path | str, gt_dir: Path | str) -> dict:
 
     Keys: ``registered``, ``total`` (images of the ground truth), ``num_points3D``,
     ``mean_track_length``, ``mean_reproj_error``, ``rot_err_median_deg``, ``rot_err_max_deg``,
-    ``rot_err_above_30deg`` (how many registered images are that far off: misplaced, not noisy),
+    ``rot_err_above_30deg`` (how many registered images are that far off: misplaced, not noisy)
+    and ``images_above_30deg`` (their names, sorted),
     ``center_err_median`` (relative to the spread of the true centres), ``auc5``, ``auc10``,
     ``auc20`` (percent). Rotation and centre errors are over the registered images after a
     similarity alignment by camera centres; unregistered images count as failures in the AUC.
@@ -173,10 +174,14 @@ def evaluate(model_dir: Path | str, gt_dir: Path | str) -> dict:
             }
             center_err = np.array([np.linalg.norm(aligned[n] - C_gt[n]) for n in common]) / spread
     aucs = pose_auc(relative_pose_errors(R_est, t_est, R_gt, t_gt))
+    far = None  # no alignment, no count
+    if np.isfinite(rot_err).all():
+        far = sorted(n for n, e in zip(common, rot_err, strict=True) if e > 30)
     stats.update(
         rot_err_median_deg=float(np.median(rot_err)),
         rot_err_max_deg=float(np.max(rot_err)),
-        rot_err_above_30deg=int(np.sum(rot_err > 30)) if np.isfinite(rot_err).all() else None,
+        rot_err_above_30deg=None if far is None else len(far),
+        images_above_30deg=far,
         center_err_median=float(np.median(center_err)),
         auc5=aucs[0],
         auc10=aucs[1],

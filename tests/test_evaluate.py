@@ -98,9 +98,11 @@ def test_evaluate_counts_images_placed_far_off(fountain, tmp_path):
     model = _moved_copy(fountain / "gt", tmp_path / "model", move)
     m = evaluate(model, fountain / "gt")
     assert m["rot_err_above_30deg"] == 3
+    assert m["images_above_30deg"] == sorted(turned)
     assert m["rot_err_max_deg"] == pytest.approx(180.0, abs=1e-3)
     assert m["rot_err_median_deg"] < 1e-3
-    assert evaluate(fountain / "gt", fountain / "gt")["rot_err_above_30deg"] == 0
+    exact = evaluate(fountain / "gt", fountain / "gt")
+    assert exact["rot_err_above_30deg"] == 0 and exact["images_above_30deg"] == []
 
 
 def test_evaluate_gives_the_same_numbers_on_every_call(fountain, tmp_path):
