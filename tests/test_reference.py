@@ -231,6 +231,28 @@ def test_sparse_labels_agree_with_depth_labels(labelled_scene):
     assert wrong_negatives <= 0.01 * negatives and negatives > 1000
 
 
+def test_occlusion_rule_labels_hidden_points_unmatched(labelled_scene):
+    """Keypoints whose point lies behind the surface the other view sees: unmatched, and
+    hidden there by the depth maps (the depth maps' visibility is the truth)."""
+    from groupmatch.synthetic.geometry import project_keypoints_from_gt
+
+    ref = read_reference(labelled_scene / "reference.h5")
+    gt = load_ground_truth(labelled_scene)
+    names = ref["names"]
+    feats = [read_features(labelled_scene / "disk.h5", n) for n in names]
+    views = scene_views(ref, [f["keypoints"] for f in feats], 2.0, 1.5)
+    added = visible = 0
+    for i, j in [(i, j) for i in range(len(names)) for j in range(len(names)) if i != j]:
+        m0, u0, _ = sparse_labels(views[i], views[j])
+        m1, u1, _ = sparse_labels(views[i], views[j], occlusion_ratio=1.25)
+        new = np.setdiff1d(u1, u0)
+        assert not np.isin(new, m1[:, 0]).any() and len(m1) <= len(m0)
+        _, seen = project_keypoints_from_gt(gt, names[i], names[j], feats[i]["keypoints"][new])
+        added, visible = added + len(new), visible + int(seen.sum())
+    print(f"occlusion rule: {added} more unmatched, {visible} of them visible by depth")
+    assert added > 500 and visible <= 0.01 * added
+
+
 def test_real_source_builds_groups_in_the_record_layout(labelled_scene, tmp_path):
     from groupmatch.training.batching import group_batch, load_scene
     from groupmatch.training.metrics import evaluate_groups

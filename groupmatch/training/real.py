@@ -11,6 +11,10 @@ COLMAP model):
   ``unmatched_px``, or when the point falls outside that view;
 - a keypoint whose whole epipolar segment in the other view (between its image's depth bounds)
   passes no keypoint of that view within ``unmatched_px`` is unmatched;
+- with ``occlusion_ratio``, a keypoint whose point falls inside the other view, which does not
+  observe it, is unmatched when that view's points around it (within ``occlusion_px``) lie
+  nearer by that factor: the point is hidden behind the surface the view sees there (the back
+  of an object seen from its front, which looks alike on a symmetric object);
 - a pair both sides of which speak must agree, each keypoint is in at most one match, and the
   local transfer between the views (fitted to the points both observe) must not stretch one
   direction over ``max_stretch`` times the other: on grazing surfaces and at depth edges a pixel
@@ -66,7 +70,7 @@ PARTIAL = "groups.partial.pt"  # the groups labelled so far (label_groups)
 # the data.real settings a label depends on (a partial cache of other settings is not resumed)
 LABEL_SETTINGS = (
     "features", "depth_px", "match_px", "unmatched_px", "depth_margin", "segment_samples",
-    "max_stretch",
+    "max_stretch", "occlusion_ratio", "occlusion_px",
 )  # fmt: skip
 
 default_real = {
@@ -83,6 +87,10 @@ default_real = {
     "depth_margin": 1.5,  # depth bounds: the 1st-99th percentile of the image's points, widened
     "segment_samples": 64,
     "max_stretch": 2.0,
+    # the occlusion rule (None: off, as version 3 was labelled): hidden when the view's points
+    # around the projection are nearer than its depth by this factor
+    "occlusion_ratio": None,
+    "occlusion_px": 8.0,
     "no_epipolar_scenes": [],  # only the point rule labels unmatched (a moving background)
     "groups_per_target": 1,
     # At most this many groups per scene, drawn evenly: a 184-photo scene does not outweigh a
@@ -111,6 +119,30 @@ class View:
             z = (X[point[has]] @ self.R.T + self.t)[:, 2]
             xn = normalized(camera, self.kpts[has])
             self.lifted[has] = (np.c_[xn, np.ones(len(has))] * z[:, None] - self.t) @ self.R
+
+    @functools.cached_property
+    def seen(self) -> tuple[cKDTree | None, np.ndarray]:
+        """The points this view observes: a tree of their pixels and their depths (S,)."""
+        uv, z = project(self.camera, self.R, self.t, self.X[self.observes])
+        ok = np.isfinite(uv).all(1)
+        return (cKDTree(uv[ok]) if ok.any() else None), z[ok]
+
+
+def occluded(view: View, uv: np.ndarray, z: np.ndarray, radius: float, ratio: float) -> np.ndarray:
+    """(Q,) bool: pixels ``uv`` (Q, 2) of ``view`` at depths ``z`` (Q,) lie behind the surface
+    it sees there: the median depth of its observed points within ``radius`` px (the nearest
+    three, at least two of them) is below z / ratio."""
+    tree, depth = view.seen
+    if tree is None or len(uv) == 0:
+        return np.zeros(len(uv), bool)
+    d, nn = tree.query(uv, k=min(3, len(depth)), distance_upper_bound=radius)
+    d, nn = d.reshape(len(uv), -1), nn.reshape(len(uv), -1)
+    near = np.isfinite(d)
+    around = np.where(near, depth[np.where(near, nn, 0)], np.nan)
+    enough = near.sum(1) >= 2
+    out = np.zeros(len(uv), bool)
+    out[enough] = np.nanmedian(around[enough], axis=1) < z[enough] / ratio
+    return out
 
 
 def keypoint_points(kpts: np.ndarray, uv: np.ndarray, ids: np.ndarray, max_px: float) -> np.ndarray:
@@ -184,9 +216,9 @@ def epipolar_far(a: View, b: View, radius: float, samples: int = 64) -> np.ndarr
     return ~(dist <= reach[:, None]).any(1)
 
 
-def _verdicts(a: View, b: View, match_px: float, unmatched_px: float):
+def _verdicts(a: View, b: View, match_px: float, unmatched_px: float, occlusion=None):
     """Per keypoint of a (N_a,): the keypoint of b it lands on (lifted at its point's depth),
-    UNMATCHED or UNKNOWN."""
+    UNMATCHED or UNKNOWN. ``occlusion``: (ratio, radius px) of :func:`occluded`, or None."""
     out = np.full(len(a.kpts), UNKNOWN, np.int64)
     has = np.flatnonzero(a.point >= 0)
     if len(has) == 0:
@@ -204,6 +236,11 @@ def _verdicts(a: View, b: View, match_px: float, unmatched_px: float):
         out[rows[d > unmatched_px]] = UNMATCHED
     elif look.any():
         out[has[look]] = UNMATCHED
+    hidden = inside & ~observed
+    if occlusion is not None and hidden.any():
+        ratio, radius = occlusion
+        z = (a.lifted[has[hidden]] @ b.R.T + b.t)[:, 2]
+        out[has[hidden][occluded(b, uv[hidden], z, radius, ratio)]] = UNMATCHED
     return out
 
 
@@ -246,12 +283,15 @@ def sparse_labels(
     samples: int = 64,
     epipolar: bool = True,
     max_stretch: float = 2.0,
+    occlusion_ratio: float | None = None,
+    occlusion_px: float = 8.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Labels of views a and b (:func:`scene_views`), as the module docstring says: matches
     (K, 2), unmatched_a (U,), unmatched_b (V,) (the shape of
     ``synthetic.geometry.true_matches``)."""
-    va = _verdicts(a, b, match_px, unmatched_px)
-    vb = _verdicts(b, a, match_px, unmatched_px)
+    occlusion = None if occlusion_ratio is None else (occlusion_ratio, occlusion_px)
+    va = _verdicts(a, b, match_px, unmatched_px, occlusion)
+    vb = _verdicts(b, a, match_px, unmatched_px, occlusion)
     # candidate pairs from either side; the other side must not contradict
     cand = {(int(i), int(j)) for i, j in zip(np.flatnonzero(va >= 0), va[va >= 0], strict=True)}
     cand |= {(int(i), int(j)) for j, i in zip(np.flatnonzero(vb >= 0), vb[vb >= 0], strict=True)}
@@ -369,6 +409,7 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
         return sparse_labels(
             views[i], views[j], rconf["match_px"], rconf["unmatched_px"],
             rconf["segment_samples"], epipolar, rconf["max_stretch"],
+            rconf["occlusion_ratio"], rconf["occlusion_px"],
         )  # fmt: skip
 
     overlap = reference_covisibility(sub)
@@ -471,6 +512,7 @@ __all__ = [
     "epipolar_far",
     "keypoint_points",
     "label_groups",
+    "occluded",
     "scene_seed",
     "scene_views",
     "sparse_labels",
