@@ -300,6 +300,34 @@ def test_real_source_builds_groups_in_the_record_layout(labelled_scene, tmp_path
     with pytest.raises(Exception, match="val_scenes is empty"):
         build_split(conf, "val", progress=False)
 
+    # other label settings label the scene again: the occlusion rule and look-alike groups
+    # (here any pair of the least co-visible ones, as the synthetic ring has no look-alikes)
+    mutual = np.minimum(O, O.T)[~np.eye(len(O), dtype=bool)]
+    far = float(np.sort(mutual)[2])
+    more = {"occlusion_ratio": 1.25, "lookalikes": 3, "lookalike_max_covisibility": far,
+            "lookalike_min_estimate": 0.0}  # fmt: skip
+    conf2 = {**conf, "real": {**conf["real"], **more}}
+    (path,) = build_split(conf2, "train", progress=False)
+    relabelled = load_scene(path)
+    assert relabelled["settings"]["occlusion_ratio"] == 1.25
+    flagged = [(g["target"], s) for g in relabelled["groups"]
+               for s, f in zip(g["sources"], g["lookalike"], strict=True) if f]  # fmt: skip
+    assert 1 <= len(flagged) <= 3 and all(O[t, s] <= far for t, s in flagged)
+    assert len(relabelled["groups"]) == len(scene["groups"]) + len(flagged)
+    metrics = evaluate_groups(oracle, [relabelled])
+    assert metrics["lookalike_pairs"] == len(flagged)
+    assert metrics["pairs"] == sum(len(g["sources"]) for g in relabelled["groups"]) - len(flagged)
+    stamp = path.stat().st_mtime_ns
+    build_split(conf2, "train", progress=False)  # the same settings: kept
+    assert path.stat().st_mtime_ns == stamp
+    # a cache from before caches kept their settings is kept while the new rules are off
+    old = torch.load(path, weights_only=True)
+    del old["settings"]
+    torch.save(old, path)
+    stamp = path.stat().st_mtime_ns
+    build_split(conf, "train", progress=False)
+    assert path.stat().st_mtime_ns == stamp
+
 
 def test_cap_groups_keeps_small_lists_and_draws_large_ones_in_order():
     from groupmatch.training.real import cap_groups

@@ -14,7 +14,7 @@ from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints, true_matches
 from groupmatch.training.batching import _remap
 from groupmatch.training.losses import assignment_nll, confidence_bce, confidence_targets
-from groupmatch.training.records import label_vectors
+from groupmatch.training.records import label_vectors, lookalike_groups
 from groupmatch.training.train import CHECKPOINT, load_config, lr_factor, train
 
 
@@ -386,3 +386,27 @@ def test_a_config_mix_replaces_the_default_mix(tmp_path):
     data = load_config(path)["data"]
     assert data["mix"] == {"real": 1.0} and data["size"] == [64, 48]
     assert data["overlap_kind"] == "pixel"  # the rest of data still merges with the defaults
+
+
+def test_lookalike_groups_pair_a_lookalike_with_true_sources():
+    """Views 0-2 see one side, 3-4 the other; the overlap estimate takes 3 for co-visible with
+    0 (a symmetric object). The look-alike groups are (0, 3) and (3, 0) only, each with true
+    sources of its target."""
+    cov = np.array(
+        [
+            [1.0, 0.5, 0.3, 0.0, 0.0],
+            [0.5, 1.0, 0.4, 0.0, 0.01],
+            [0.3, 0.4, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0, 0.6],
+            [0.0, 0.01, 0.0, 0.6, 1.0],
+        ]
+    )
+    est = cov.copy()
+    est[0, 3] = 0.25  # one direction is enough
+    est[1, 4] = 0.05  # below min_estimate
+    groups = lookalike_groups(cov, est, np.random.default_rng(0), (3, 3), (0.1, 0.7), 10)
+    assert [(t, s, f) for t, s, f in groups] == [(0, [1, 2, 3], [False, False, True]),
+                                                 (3, [0, 4], [True, False])]  # fmt: skip
+    capped = lookalike_groups(cov, est, np.random.default_rng(0), (2, 2), (0.1, 0.7), 1)
+    assert len(capped) == 1 and capped[0][0] in (0, 3)
+    assert lookalike_groups(cov, cov, np.random.default_rng(0), (2, 3), (0.1, 0.7), 10) == []

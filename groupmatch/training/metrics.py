@@ -84,9 +84,12 @@ def evaluate_groups(
     """Metrics of ``predict`` (group inputs -> matches0 (M, N)) over the groups of ``scenes``
     (every scene's groups in turn, the first ``max_groups`` of that order), each image with its
     ``max_keypoints`` best keypoints. spread: take ``max_groups`` evenly spaced groups instead.
-    The AUCs are of :func:`pair_error` (degrees or pixels): pass scenes of one kind."""
+    The AUCs are of :func:`pair_error` (degrees or pixels): pass scenes of one kind. Look-alike
+    sources (a group's ``lookalike`` flags: they see none of the target) have no pose to find:
+    they stay out of the AUC, precision and recall, and ``lookalike_matches_per_pair`` counts
+    the matches predicted on them (all false)."""
     correct = predicted = positives = total = 0
-    errors = []
+    errors, lookalike_matches = [], []
     items = [(s, g) for s in scenes for g in s["groups"]]
     if spread and max_groups and len(items) > max_groups:
         items = [items[int(k)] for k in np.linspace(0, len(items) - 1, max_groups).round()]
@@ -98,9 +101,13 @@ def evaluate_groups(
         t_idx = group["target"]
         kt = _kept(scene["features"][t_idx]["keypoints"].numpy(), keep_t)
         size = scene["features"][t_idx]["image_size"].numpy()
+        lookalike = group.get("lookalike") or [False] * len(group["sources"])
         for k, s_idx in enumerate(group["sources"]):
             lab = data["labels0"][k].numpy()
             mk = m0[k]
+            if lookalike[k]:
+                lookalike_matches.append(int((mk >= 0).sum()))
+                continue
             c, p, n = match_counts(mk, lab)
             correct, predicted, positives = correct + c, predicted + p, positives + n
             total += int((mk >= 0).sum())
@@ -114,4 +121,7 @@ def evaluate_groups(
     out["recall"] = 100.0 * correct / max(positives, 1)
     out["matches_per_pair"] = total / max(len(errors), 1)
     out["pairs"] = len(errors)
+    if lookalike_matches:
+        out["lookalike_matches_per_pair"] = float(np.mean(lookalike_matches))
+        out["lookalike_pairs"] = len(lookalike_matches)
     return out

@@ -31,6 +31,7 @@ Scenes are split by name (``data.real.train_scenes`` / ``val_scenes``).
 from __future__ import annotations
 
 import functools
+import logging
 import zlib
 from pathlib import Path
 
@@ -55,16 +56,19 @@ from ..reference import (
     read_reference,
     reference_covisibility,
 )
+from ..retrieval import estimate_overlap
 from .records import (
     CACHE,
     camera_record,
     feature_record,
     inference_tracks,
     label_group,
+    lookalike_groups,
     pick_groups,
     save_atomic,
 )
 
+logger = logging.getLogger("groupmatch")
 UNKNOWN, UNMATCHED = -2, -1
 PARTIAL = "groups.partial.pt"  # the groups labelled so far (label_groups)
 # the data.real settings a label depends on (a partial cache of other settings is not resumed)
@@ -72,6 +76,9 @@ LABEL_SETTINGS = (
     "features", "depth_px", "match_px", "unmatched_px", "depth_margin", "segment_samples",
     "max_stretch", "occlusion_ratio", "occlusion_px",
 )  # fmt: skip
+# the data.real settings the groups depend on beyond the labels
+GROUP_SETTINGS = ("groups_per_target", "max_groups", "lookalikes", "lookalike_max_covisibility",
+                  "lookalike_min_estimate")  # fmt: skip
 
 default_real = {
     "datasets": "../shared/datasets/real",  # beside the project root
@@ -91,6 +98,12 @@ default_real = {
     # around the projection are nearer than its depth by this factor
     "occlusion_ratio": None,
     "occlusion_px": 8.0,
+    # groups with a look-alike source (records.lookalike_groups), at most this many a scene
+    # beyond max_groups (0: none, as version 3); the overlap estimate is the pipeline's
+    # (retrieval.estimate_overlap on the scene's features)
+    "lookalikes": 0,
+    "lookalike_max_covisibility": 0.02,
+    "lookalike_min_estimate": 0.1,
     "no_epipolar_scenes": [],  # only the point rule labels unmatched (a moving background)
     "groups_per_target": 1,
     # At most this many groups per scene, drawn evenly: a 184-photo scene does not outweigh a
@@ -383,8 +396,18 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
     out = Path(rconf["cache"]) / scene
     cache = out / CACHE
     reference = build_reference(scene, rconf)  # first: it drops labels it makes out of date
+    epipolar = scene not in rconf["no_epipolar_scenes"]
+    settings = {k: rconf[k] for k in LABEL_SETTINGS} | {"epipolar": epipolar}
+    cache_settings = settings | {k: rconf[k] for k in GROUP_SETTINGS}
+    cache_settings |= {"num_sources": list(conf["num_sources"]), "overlap": list(conf["overlap"])}
+    cache_settings["seed"] = seed
     if cache.is_file():
-        return cache
+        stored = torch.load(cache, weights_only=True).get("settings")
+        # caches written before they kept their settings: those of version 3's labels
+        unchanged = rconf["occlusion_ratio"] is None and not rconf["lookalikes"]
+        if stored == cache_settings or (stored is None and unchanged):
+            return cache
+        logger.info("%s was labelled with other settings: labelling %s again", cache, scene)
     ref = read_reference(reference)
     fconf = dict(rconf["features"])
     kind = fconf["type"]
@@ -402,7 +425,6 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
     views = scene_views(
         sub, [f["keypoints"] for f in feats], rconf["depth_px"], rconf["depth_margin"]
     )
-    epipolar = scene not in rconf["no_epipolar_scenes"]
 
     @functools.cache
     def labels(i, j):
@@ -422,11 +444,22 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
         rconf["groups_per_target"],
     )
     groups = cap_groups(groups, rconf["max_groups"], rng)
+    if rconf["lookalikes"]:
+        estimate = estimate_overlap(out / f"{kind}.h5", sub["names"])
+        groups += lookalike_groups(
+            overlap, estimate, rng, tuple(conf["num_sources"]), tuple(conf["overlap"]),
+            rconf["lookalikes"], rconf["lookalike_max_covisibility"],
+            rconf["lookalike_min_estimate"],
+        )  # fmt: skip
     source_tracks = inference_tracks(feats, sub["cameras"])
-    settings = {k: rconf[k] for k in LABEL_SETTINGS} | {"epipolar": epipolar}
+
+    def label(t, sources, lookalike=None):
+        record = label_group(feats, t, sources, labels, source_tracks)
+        return record | {"lookalike": lookalike or [False] * len(sources)}
+
     out_groups = label_groups(
         groups,
-        lambda t, s: label_group(feats, t, s, labels, source_tracks),
+        label,
         out / PARTIAL,
         settings,
         progress=f"[real {scene}]" if progress else None,
@@ -440,6 +473,7 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
         "t": torch.from_numpy(np.asarray(sub["t"])),
         "features": [feature_record(f) for f in feats],
         "groups": out_groups,
+        "settings": cache_settings,
     }
     save_atomic(data, cache)
     (out / PARTIAL).unlink(missing_ok=True)
@@ -449,12 +483,13 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
 def label_groups(
     groups: list, label, partial: Path, settings: dict, every: int = 10, progress: str | None = None
 ) -> list[dict]:
-    """``label(target, sources)`` of each group, in order. Every ``every`` groups the records so
-    far are kept in ``partial``; a run that finds it, written for the same groups and label
-    ``settings``, goes on after them (a label cache of a large scene takes most of an hour, and
-    background runs die when a session ends). The caller removes ``partial`` once the records
-    are saved."""
-    key = {"groups": [[int(t), [int(x) for x in s]] for t, s in groups], "settings": settings}
+    """``label(*group)`` of each group ((target, sources, ...)), in order. Every ``every``
+    groups the records so far are kept in ``partial``; a run that finds it, written for the
+    same groups and label ``settings``, goes on after them (a label cache of a large scene
+    takes most of an hour, and background runs die when a session ends). The caller removes
+    ``partial`` once the records are saved."""
+    key = [[int(t), [int(x) for x in s], *rest] for t, s, *rest in groups]
+    key = {"groups": key, "settings": settings}
     done = []
     if partial.is_file():
         saved = torch.load(partial, weights_only=True)

@@ -11,6 +11,9 @@ A source (:mod:`.synthetic`, :mod:`.homography`, :mod:`.real`) writes per scene 
                  labels0 per source (N_s,) long: target keypoint, -1 unmatched, -2 ignored
                  labels1 per source (N_t,) long: source keypoint, -1 unmatched, -2 ignored
                  track_ids per source (N_s,) long: intra-group track of each keypoint or -1
+                 lookalike per source bool (real groups; optional): a view that the
+                 pipeline's overlap estimate takes for co-visible and that sees none of the
+                 target (its labels are all unmatched or ignored)
 
 plus what its metric needs: ``R`` (N, 3, 3) and ``t`` (N, 3) cam_from_world poses with ``K``
 (3, 3) (one pinhole camera) or ``cameras`` (per image: model, width, height, params, COLMAP's
@@ -63,6 +66,41 @@ def pick_groups(
             if len(cand) < m:
                 break
             groups.append((t, sorted(int(s) for s in rng.choice(cand, m, replace=False))))
+    return groups
+
+
+def lookalike_groups(
+    covisibility: np.ndarray,
+    estimate: np.ndarray,
+    rng: np.random.Generator,
+    num_sources: tuple[int, int],
+    bounds: tuple[float, float],
+    count: int,
+    max_covisibility: float = 0.02,
+    min_estimate: float = 0.1,
+) -> list[tuple[int, list[int], list[bool]]]:
+    """Groups (target, sources, flags: which source is the look-alike). The look-alike is a
+    view s whose overlap ``estimate`` with the target (the pipeline's, either direction)
+    reaches ``min_estimate`` while its true ``covisibility`` (mutual, as :func:`pick_groups`)
+    stays at most ``max_covisibility``: the opposite side of a symmetric object, taken for the
+    same. The other sources are drawn as :func:`pick_groups` draws them (M - 1 of them, as
+    many as there are). At most ``count`` groups, one per (target, look-alike) pair, drawn
+    without replacement."""
+    n = len(covisibility)
+    mutual = np.minimum(covisibility, covisibility.T)
+    est = np.maximum(estimate, estimate.T)
+    pairs = np.argwhere(
+        (est >= min_estimate) & (mutual <= max_covisibility) & ~np.eye(n, dtype=bool)
+    )
+    if len(pairs) > count:
+        pairs = pairs[np.sort(rng.choice(len(pairs), count, replace=False))]
+    groups = []
+    for t, s in pairs.tolist():  # plain ints: the records load with weights_only
+        cand = [u for u in range(n) if u not in (t, s) and bounds[0] <= mutual[t, u] <= bounds[1]]
+        m = int(rng.integers(num_sources[0], num_sources[1] + 1))
+        others = rng.choice(cand, min(m - 1, len(cand)), replace=False) if cand else []
+        sources = sorted([s, *(int(u) for u in others)])
+        groups.append((t, sources, [u == s for u in sources]))
     return groups
 
 
@@ -181,6 +219,7 @@ __all__ = [
     "inference_tracks",
     "label_group",
     "label_vectors",
+    "lookalike_groups",
     "pick_groups",
     "pinhole_camera",
     "save_atomic",
