@@ -301,19 +301,22 @@ def test_real_source_builds_groups_in_the_record_layout(labelled_scene, tmp_path
         build_split(conf, "val", progress=False)
 
     # other label settings label the scene again: the occlusion rule and look-alike groups
-    # (here any pair of the least co-visible ones, as the synthetic ring has no look-alikes)
+    # (here the least co-visible pairs, as the synthetic ring has no look-alikes; the
+    # pipeline matches every pair of 8 images)
     mutual = np.minimum(O, O.T)[~np.eye(len(O), dtype=bool)]
     far = float(np.sort(mutual)[2])
-    more = {"occlusion_ratio": 1.25, "lookalikes": 3, "lookalike_max_covisibility": far,
-            "lookalike_min_estimate": 0.0}  # fmt: skip
+    more = {"occlusion_ratio": 1.25, "lookalikes": 3, "lookalike_max_covisibility": far}
     conf2 = {**conf, "real": {**conf["real"], **more}}
     (path,) = build_split(conf2, "train", progress=False)
     relabelled = load_scene(path)
     assert relabelled["settings"]["occlusion_ratio"] == 1.25
     flagged = [(g["target"], s) for g in relabelled["groups"]
                for s, f in zip(g["sources"], g["lookalike"], strict=True) if f]  # fmt: skip
-    assert 1 <= len(flagged) <= 3 and all(O[t, s] <= far for t, s in flagged)
-    assert len(relabelled["groups"]) == len(scene["groups"]) + len(flagged)
+    assert 1 <= len(flagged) and all(O[t, s] <= far for t, s in flagged)
+    lookalike = [g for g in relabelled["groups"] if any(g["lookalike"])]
+    assert 1 <= len(lookalike) <= 3
+    assert len(relabelled["groups"]) == len(scene["groups"]) + len(lookalike)
+    assert (cache / "s" / "overlap" / "pairs.txt").is_file()  # the pipeline's own stage
     metrics = evaluate_groups(oracle, [relabelled])
     assert metrics["lookalike_pairs"] == len(flagged)
     assert metrics["pairs"] == sum(len(g["sources"]) for g in relabelled["groups"]) - len(flagged)

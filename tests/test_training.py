@@ -388,10 +388,10 @@ def test_a_config_mix_replaces_the_default_mix(tmp_path):
     assert data["overlap_kind"] == "pixel"  # the rest of data still merges with the defaults
 
 
-def test_lookalike_groups_pair_a_lookalike_with_true_sources():
-    """Views 0-2 see one side, 3-4 the other; the overlap estimate takes 3 for co-visible with
-    0 (a symmetric object). The look-alike groups are (0, 3) and (3, 0) only, each with true
-    sources of its target."""
+def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():
+    """Views 0-2 see one side, 3-4 the other; the pipeline matches 0-3, 1-3 and 0-4 across (a
+    symmetric object). Each look-alike pair gives a group: the look-alike with the views
+    co-visible with it that the pipeline also matches with the target; repeats are dropped."""
     cov = np.array(
         [
             [1.0, 0.5, 0.3, 0.0, 0.0],
@@ -401,12 +401,17 @@ def test_lookalike_groups_pair_a_lookalike_with_true_sources():
             [0.0, 0.01, 0.0, 0.6, 1.0],
         ]
     )
-    est = cov.copy()
-    est[0, 3] = 0.25  # one direction is enough
-    est[1, 4] = 0.05  # below min_estimate
-    groups = lookalike_groups(cov, est, np.random.default_rng(0), (3, 3), (0.1, 0.7), 10)
-    assert [(t, s, f) for t, s, f in groups] == [(0, [1, 2, 3], [False, False, True]),
-                                                 (3, [0, 4], [True, False])]  # fmt: skip
-    capped = lookalike_groups(cov, est, np.random.default_rng(0), (2, 2), (0.1, 0.7), 1)
-    assert len(capped) == 1 and capped[0][0] in (0, 3)
-    assert lookalike_groups(cov, cov, np.random.default_rng(0), (2, 3), (0.1, 0.7), 10) == []
+    matched = np.zeros((5, 5), bool)
+    for i, j in [(0, 1), (0, 2), (1, 2), (3, 4), (0, 3), (1, 3), (0, 4)]:
+        matched[i, j] = True  # one direction is enough
+    groups = lookalike_groups(cov, matched, np.random.default_rng(0), (3, 3), (0.1, 0.7), 10)
+    assert groups == [
+        (0, [3, 4], [True, True]),
+        (1, [3], [True]),
+        (3, [0, 1], [True, True]),
+        (4, [0], [True]),
+    ]
+    capped = lookalike_groups(cov, matched, np.random.default_rng(0), (2, 2), (0.1, 0.7), 1)
+    assert len(capped) == 1 and capped[0] in groups
+    within = np.triu(cov >= 0.1, 1)  # the pipeline matches only co-visible pairs
+    assert lookalike_groups(cov, within, np.random.default_rng(0), (2, 3), (0.1, 0.7), 10) == []

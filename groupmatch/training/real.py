@@ -40,9 +40,10 @@ import pycolmap
 import torch
 from scipy.spatial import cKDTree
 
+from .. import retrieval
 from ..errors import GroupmatchError
 from ..features import extract
-from ..io import list_feature_names, read_features
+from ..io import list_feature_names, read_features, read_pairs
 from ..reference import (
     REFERENCE,
     add_triangulated,
@@ -56,7 +57,6 @@ from ..reference import (
     read_reference,
     reference_covisibility,
 )
-from ..retrieval import estimate_overlap
 from .records import (
     CACHE,
     camera_record,
@@ -77,8 +77,7 @@ LABEL_SETTINGS = (
     "max_stretch", "occlusion_ratio", "occlusion_px",
 )  # fmt: skip
 # the data.real settings the groups depend on beyond the labels
-GROUP_SETTINGS = ("groups_per_target", "max_groups", "lookalikes", "lookalike_max_covisibility",
-                  "lookalike_min_estimate")  # fmt: skip
+GROUP_SETTINGS = ("groups_per_target", "max_groups", "lookalikes", "lookalike_max_covisibility")
 
 default_real = {
     "datasets": "../shared/datasets/real",  # beside the project root
@@ -98,12 +97,11 @@ default_real = {
     # around the projection are nearer than its depth by this factor
     "occlusion_ratio": None,
     "occlusion_px": 8.0,
-    # groups with a look-alike source (records.lookalike_groups), at most this many a scene
-    # beyond max_groups (0: none, as version 3); the overlap estimate is the pipeline's
-    # (retrieval.estimate_overlap on the scene's features)
+    # groups with look-alike sources (records.lookalike_groups), at most this many a scene
+    # beyond max_groups (0: none, as version 3), from the pairs the pipeline's overlap stage
+    # (retrieval.run on the scene's features, kept in <cache>/<scene>/overlap) would match
     "lookalikes": 0,
     "lookalike_max_covisibility": 0.02,
-    "lookalike_min_estimate": 0.1,
     "no_epipolar_scenes": [],  # only the point rule labels unmatched (a moving background)
     "groups_per_target": 1,
     # At most this many groups per scene, drawn evenly: a 184-photo scene does not outweigh a
@@ -445,11 +443,10 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
     )
     groups = cap_groups(groups, rconf["max_groups"], rng)
     if rconf["lookalikes"]:
-        estimate = estimate_overlap(out / f"{kind}.h5", sub["names"])
         groups += lookalike_groups(
-            overlap, estimate, rng, tuple(conf["num_sources"]), tuple(conf["overlap"]),
-            rconf["lookalikes"], rconf["lookalike_max_covisibility"],
-            rconf["lookalike_min_estimate"],
+            overlap, pipeline_pairs(out / f"{kind}.h5", sub["names"], out / "overlap"), rng,
+            tuple(conf["num_sources"]), tuple(conf["overlap"]), rconf["lookalikes"],
+            rconf["lookalike_max_covisibility"],
         )  # fmt: skip
     source_tracks = inference_tracks(feats, sub["cameras"])
 
@@ -478,6 +475,17 @@ def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Pat
     save_atomic(data, cache)
     (out / PARTIAL).unlink(missing_ok=True)
     return cache
+
+
+def pipeline_pairs(features: Path, names: list[str], out_dir: Path) -> np.ndarray:
+    """(N, N) bool: the pairs of ``names`` that the pipeline's overlap stage (its defaults)
+    would match on these features; its outputs are kept in ``out_dir``."""
+    paths = retrieval.run(features, out_dir, names=names)
+    index = {n: i for i, n in enumerate(names)}
+    matched = np.zeros((len(names), len(names)), bool)
+    for a, b in read_pairs(paths["pairs"]):
+        matched[index[a], index[b]] = matched[index[b], index[a]] = True
+    return matched
 
 
 def label_groups(
@@ -548,6 +556,7 @@ __all__ = [
     "keypoint_points",
     "label_groups",
     "occluded",
+    "pipeline_pairs",
     "scene_seed",
     "scene_views",
     "sparse_labels",

@@ -71,36 +71,39 @@ def pick_groups(
 
 def lookalike_groups(
     covisibility: np.ndarray,
-    estimate: np.ndarray,
+    matched: np.ndarray,
     rng: np.random.Generator,
     num_sources: tuple[int, int],
     bounds: tuple[float, float],
     count: int,
     max_covisibility: float = 0.02,
-    min_estimate: float = 0.1,
 ) -> list[tuple[int, list[int], list[bool]]]:
-    """Groups (target, sources, flags: which source is the look-alike). The look-alike is a
-    view s whose overlap ``estimate`` with the target (the pipeline's, either direction)
-    reaches ``min_estimate`` while its true ``covisibility`` (mutual, as :func:`pick_groups`)
-    stays at most ``max_covisibility``: the opposite side of a symmetric object, taken for the
-    same. The other sources are drawn as :func:`pick_groups` draws them (M - 1 of them, as
-    many as there are). At most ``count`` groups, one per (target, look-alike) pair, drawn
-    without replacement."""
+    """Groups (target, sources, flags: which sources are look-alikes) as the pipeline forms
+    them where it goes wrong: a pair it matches (``matched`` (N, N) bool, its ``pairs.txt``)
+    whose true ``covisibility`` (mutual, as :func:`pick_groups`) stays at most
+    ``max_covisibility`` (the opposite side of a symmetric object, taken for the same), with
+    the look-alike s a source. The other sources (M - 1, as many as there are) are views
+    co-visible with s within ``bounds`` that the pipeline also matches with the target, as a
+    group of co-visible views would meet it; each is flagged when it sees none of the target
+    either. At most ``count`` groups, from as many (target, look-alike) pairs drawn without
+    replacement, each group once."""
     n = len(covisibility)
     mutual = np.minimum(covisibility, covisibility.T)
-    est = np.maximum(estimate, estimate.T)
-    pairs = np.argwhere(
-        (est >= min_estimate) & (mutual <= max_covisibility) & ~np.eye(n, dtype=bool)
-    )
+    matched = matched | matched.T
+    unseen = mutual <= max_covisibility
+    pairs = np.argwhere(matched & unseen & ~np.eye(n, dtype=bool))
     if len(pairs) > count:
         pairs = pairs[np.sort(rng.choice(len(pairs), count, replace=False))]
     groups = []
     for t, s in pairs.tolist():  # plain ints: the records load with weights_only
-        cand = [u for u in range(n) if u not in (t, s) and bounds[0] <= mutual[t, u] <= bounds[1]]
+        cand = [u for u in range(n) if u not in (t, s) and matched[t, u]
+                and bounds[0] <= mutual[s, u] <= bounds[1]]  # fmt: skip
         m = int(rng.integers(num_sources[0], num_sources[1] + 1))
         others = rng.choice(cand, min(m - 1, len(cand)), replace=False) if cand else []
         sources = sorted([s, *(int(u) for u in others)])
-        groups.append((t, sources, [u == s for u in sources]))
+        group = (t, sources, [bool(unseen[t, u]) for u in sources])
+        if group not in groups:
+            groups.append(group)
     return groups
 
 
