@@ -53,10 +53,13 @@ import pycolmap
 from groupmatch.colmap_db import verified_pairs
 from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate, poses, vector_angle_deg
+from groupmatch.grouping import read_groups
+from groupmatch.io import read_pairs
 from groupmatch.mapping import mapper_options, model_stats
 from groupmatch.mapping import reconstruct as map_database
 from groupmatch.pipeline import reconstruct, start_from_features
 from groupmatch.reference import REFERENCE, read_reference
+from groupmatch.schedule import make_schedule
 from groupmatch.stages import peak_memory_mb, reset_peak_memory
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -255,24 +258,48 @@ def metrics_of(row: dict, gt: Path | None, total: int) -> dict:
     return evaluate(row["model"], gt)
 
 
-def opposite_views(database: Path, gt: Path, photos: set[str]) -> str:
+def how_matched(out: Path) -> dict[tuple[str, str], str]:
+    """How a default run in ``out`` matched each of its pairs (names sorted): "in a group"
+    (connecting's LightGlue), "pass of k" (a CoMatcher pass of k sources) or "pairwise"; its
+    schedule rebuilt from groups.json and pairs.txt as the pipeline builds it."""
+    names = (out / "images.txt").read_text().split()
+    index = {n: i for i, n in enumerate(names)}
+    groups = [sorted(index[n] for n in g) for g in read_groups(out / "groups.json")[0]]
+    schedule = make_schedule(
+        groups, [(index[a], index[b]) for a, b in read_pairs(out / "pairs.txt")]
+    )
+    kinds = {p: "in a group" for pairs in schedule.intra.values() for p in pairs}
+    kinds |= {p: f"pass of {len(q.sources)}" for q in schedule.passes for p in q.pairs}
+    kinds |= {p: "pairwise" for p in schedule.pairwise}
+    return {tuple(sorted((names[i], names[j]))): k for (i, j), k in kinds.items()}
+
+
+def opposite_views(database: Path, gt: Path, photos: set[str], kinds: dict) -> str:
     """How the verified pairs (15+ inliers) of ``database`` split between photos seen from the
     same side of the subject and photos whose reference viewing directions are over 90 degrees
     apart (symmetric look-alikes: such a pair can only be a false match), over all pairs and
-    over the pairs of ``photos``."""
+    over the pairs of ``photos``; and the opposite ones by how the default matched them
+    (``kinds``, :func:`how_matched`), with their median inliers."""
     R = poses(pycolmap.Reconstruction(str(gt)))[0]
     split = {"all": ([], []), "of those": ([], [])}
+    by_kind: dict[str, list[int]] = {}
     for (a, b), k in verified_pairs(database, 15).items():
         if a in R and b in R:
             far = bool(vector_angle_deg(R[a][2], R[b][2]) > 90)  # row 2: viewing direction
             split["all"][far].append(k)
             if a in photos or b in photos:
                 split["of those"][far].append(k)
+            if far:
+                by_kind.setdefault(kinds.get((a, b), "?"), []).append(k)
     (_, opposite), (near, far) = split["all"], split["of those"]
+    kind_text = ", ".join(
+        f"{kind} {len(v)} (median {np.median(v):.0f})" for kind, v in sorted(by_kind.items())
+    )
     return (
-        f"{len(opposite)} opposite-view pairs (median {np.median(opposite or [0]):.0f} inliers); "
-        f"pairs of those photos: {len(far)} opposite with {sum(far)} inliers, {len(near)} "
-        f"same-side with {sum(near)} ({sum(far) / max(1, sum(near)):.2f})"
+        f"{len(opposite)} opposite-view pairs (median {np.median(opposite or [0]):.0f} inliers; "
+        f"by how the default matched them: {kind_text}); pairs of those photos: {len(far)} "
+        f"opposite with {sum(far)} inliers, {len(near)} same-side with {sum(near)} "
+        f"({sum(far) / max(1, sum(near)):.2f})"
     )
 
 
@@ -310,8 +337,9 @@ def main() -> None:
         if gt is not None and disk:
             off = set().union(*(m.get("images_above_30deg") or [] for _, m in disk))
             sides.append(f"{scene}: {len(off)} photos a DISK model turns > 30 deg off")
+            kinds = how_matched(work / "default")
             for method, _ in disk:
-                report = opposite_views(work / method / "database.db", gt, off)
+                report = opposite_views(work / method / "database.db", gt, off, kinds)
                 sides.append(f"{scene} {method}: {report}")
         if ref_cost:
             rows.append((scene, "COLMAP, every pair (the reference)", ref_cost, ref_cost))
