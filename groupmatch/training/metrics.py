@@ -85,9 +85,9 @@ def evaluate_groups(
     (every scene's groups in turn, the first ``max_groups`` of that order), each image with its
     ``max_keypoints`` best keypoints. spread: take ``max_groups`` evenly spaced groups instead.
     The AUCs are of :func:`pair_error` (degrees or pixels): pass scenes of one kind. Look-alike
-    sources (a group's ``lookalike`` flags: they see none of the target) have no pose to find:
-    they stay out of the AUC, precision and recall, and ``lookalike_matches_per_pair`` counts
-    the matches predicted on them (all false)."""
+    sources (a group's ``lookalike`` flags: they see almost none of the target) have no pose to
+    find: they stay out of the AUC, precision and recall, and ``lookalike_matches_per_pair``
+    counts the matches predicted on them (false but for the few points they share)."""
     correct = predicted = positives = total = 0
     errors, lookalike_matches = [], []
     items = [(s, g) for s in scenes for g in s["groups"]]

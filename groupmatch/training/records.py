@@ -11,9 +11,9 @@ A source (:mod:`.synthetic`, :mod:`.homography`, :mod:`.real`) writes per scene 
                  labels0 per source (N_s,) long: target keypoint, -1 unmatched, -2 ignored
                  labels1 per source (N_t,) long: source keypoint, -1 unmatched, -2 ignored
                  track_ids per source (N_s,) long: intra-group track of each keypoint or -1
-                 lookalike per source bool (real groups; optional): a view that the
-                 pipeline's overlap estimate takes for co-visible and that sees none of the
-                 target (its labels are all unmatched or ignored)
+                 lookalike per source bool (real groups; optional): a view the pipeline
+                 matches with the target that sees (almost) none of it: its labels are
+                 unmatched or ignored but for the few points they share
 
 plus what its metric needs: ``R`` (N, 3, 3) and ``t`` (N, 3) cam_from_world poses with ``K``
 (3, 3) (one pinhole camera) or ``cameras`` (per image: model, width, height, params, COLMAP's
