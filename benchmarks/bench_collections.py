@@ -52,7 +52,7 @@ import pycolmap
 
 from groupmatch.colmap_db import verified_pairs
 from groupmatch.config import load_config
-from groupmatch.evaluate import evaluate, poses, vector_angle_deg
+from groupmatch.evaluate import evaluate, model_covisibility, poses, vector_angle_deg
 from groupmatch.grouping import read_groups
 from groupmatch.io import read_pairs
 from groupmatch.mapping import mapper_options, model_stats
@@ -277,15 +277,21 @@ def how_matched(out: Path) -> dict[tuple[str, str], str]:
 def opposite_views(database: Path, gt: Path, photos: set[str], kinds: dict) -> str:
     """How the verified pairs (15+ inliers) of ``database`` split between photos seen from the
     same side of the subject and photos whose reference viewing directions are over 90 degrees
-    apart (symmetric look-alikes: such a pair can only be a false match), over all pairs and
-    over the pairs of ``photos``; and the opposite ones by how the default matched them
-    (``kinds``, :func:`how_matched`), with their median inliers."""
-    R = poses(pycolmap.Reconstruction(str(gt)))[0]
+    apart (look-alikes of a symmetric subject, when they share no reference point: how many
+    share almost none is printed), over all pairs and over the pairs of ``photos``; and the
+    opposite ones by how the default matched them (``kinds``, :func:`how_matched`), with their
+    median inliers."""
+    reference = pycolmap.Reconstruction(str(gt))
+    R = poses(reference)[0]
+    index = {n: i for i, n in enumerate(sorted(R))}
+    covisibility = model_covisibility(reference, sorted(R))
     split = {"all": ([], []), "of those": ([], [])}
     by_kind: dict[str, list[int]] = {}
+    unseen = 0
     for (a, b), k in verified_pairs(database, 15).items():
         if a in R and b in R:
             far = bool(vector_angle_deg(R[a][2], R[b][2]) > 90)  # row 2: viewing direction
+            unseen += far and covisibility[index[a], index[b]] < 0.02
             split["all"][far].append(k)
             if a in photos or b in photos:
                 split["of those"][far].append(k)
@@ -296,7 +302,8 @@ def opposite_views(database: Path, gt: Path, photos: set[str], kinds: dict) -> s
         f"{kind} {len(v)} (median {np.median(v):.0f})" for kind, v in sorted(by_kind.items())
     )
     return (
-        f"{len(opposite)} opposite-view pairs (median {np.median(opposite or [0]):.0f} inliers; "
+        f"{len(opposite)} opposite-view pairs ({unseen} under 0.02 reference co-visibility; "
+        f"median {np.median(opposite or [0]):.0f} inliers; "
         f"by how the default matched them: {kind_text}); pairs of those photos: {len(far)} "
         f"opposite with {sum(far)} inliers, {len(near)} same-side with {sum(near)} "
         f"({sum(far) / max(1, sum(near)):.2f})"
