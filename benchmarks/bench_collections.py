@@ -283,8 +283,9 @@ def opposite_views(database: Path, gt: Path, photos: set[str], kinds: dict) -> s
     median inliers."""
     reference = pycolmap.Reconstruction(str(gt))
     R = poses(reference)[0]
-    index = {n: i for i, n in enumerate(sorted(R))}
-    covisibility = model_covisibility(reference, sorted(R))
+    names = sorted(R)
+    index = {n: i for i, n in enumerate(names)}
+    covisibility = model_covisibility(reference, names)
     split = {"all": ([], []), "of those": ([], [])}
     by_kind: dict[str, list[int]] = {}
     unseen = 0
