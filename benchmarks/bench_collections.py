@@ -53,11 +53,10 @@ import pycolmap
 from groupmatch.colmap_db import verified_pairs
 from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate, model_covisibility, poses, vector_angle_deg
-from groupmatch.grouping import read_groups
 from groupmatch.io import read_pairs
 from groupmatch.mapping import mapper_options, model_stats
 from groupmatch.mapping import reconstruct as map_database
-from groupmatch.pipeline import reconstruct, start_from_features
+from groupmatch.pipeline import reconstruct, stage_grouping, start_from_features
 from groupmatch.reference import REFERENCE, read_reference
 from groupmatch.schedule import make_schedule
 from groupmatch.stages import peak_memory_mb, reset_peak_memory
@@ -264,9 +263,10 @@ def how_matched(out: Path) -> dict[tuple[str, str], str]:
     schedule rebuilt from groups.json and pairs.txt as the pipeline builds it."""
     names = (out / "images.txt").read_text().split()
     index = {n: i for i, n in enumerate(names)}
-    groups = [sorted(index[n] for n in g) for g in read_groups(out / "groups.json")[0]]
+    groups = stage_grouping(out, names, load_config())  # its groups.json, in the run's order
     schedule = make_schedule(
-        groups, [(index[a], index[b]) for a, b in read_pairs(out / "pairs.txt")]
+        [[index[n] for n in g] for g in groups],
+        [(index[a], index[b]) for a, b in read_pairs(out / "pairs.txt")],
     )
     kinds = {p: "in a group" for pairs in schedule.intra.values() for p in pairs}
     kinds |= {p: f"pass of {len(q.sources)}" for q in schedule.passes for p in q.pairs}
@@ -291,12 +291,12 @@ def opposite_views(database: Path, gt: Path, photos: set[str], kinds: dict) -> s
     unseen = 0
     for (a, b), k in verified_pairs(database, 15).items():
         if a in R and b in R:
-            far = bool(vector_angle_deg(R[a][2], R[b][2]) > 90)  # row 2: viewing direction
-            unseen += far and covisibility[index[a], index[b]] < 0.02
-            split["all"][far].append(k)
+            apart = bool(vector_angle_deg(R[a][2], R[b][2]) > 90)  # row 2: viewing direction
+            unseen += apart and covisibility[index[a], index[b]] < 0.02
+            split["all"][apart].append(k)
             if a in photos or b in photos:
-                split["of those"][far].append(k)
-            if far:
+                split["of those"][apart].append(k)
+            if apart:
                 by_kind.setdefault(kinds.get((a, b), "?"), []).append(k)
     (_, opposite), (near, far) = split["all"], split["of those"]
     kind_text = ", ".join(
