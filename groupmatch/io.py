@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import hashlib
 import json
 import os
 import re
@@ -199,6 +200,22 @@ def list_feature_names(path: Path | str) -> list[str]:
         return []
     with h5py.File(path, "r") as fd:
         return sorted(_walk_groups(fd, FEATURE_KEYS))
+
+
+def features_digest(path: Path | str, names: list[str]) -> str:
+    """SHA-1 of the features of ``names``, in that order: every dataset's name, dtype, shape
+    and bytes, not the attributes (the photo's size and time that the features stage records
+    change when a folder is copied, the features do not)."""
+    digest = hashlib.sha1()
+    with h5py.File(path, "r") as fd:
+        for name in names:
+            grp = fd[name]
+            digest.update(name.encode() + b"\0")
+            for key in sorted(grp.keys()):
+                data = np.ascontiguousarray(grp[key][()])
+                digest.update(f"{key}:{data.dtype.str}:{data.shape}".encode())
+                digest.update(data.tobytes())
+    return digest.hexdigest()
 
 
 def write_features(fd: h5py.File, name: str, features: dict[str, np.ndarray]) -> None:

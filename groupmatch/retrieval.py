@@ -40,7 +40,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 
 from .executor import LocalExecutor, identity
-from .io import atomic_write, list_feature_names, read_features, write_pairs
+from .io import atomic_write, features_digest, list_feature_names, read_features, write_pairs
 from .text import plural
 from .tracks import build_tracks, track_covisibility
 
@@ -501,7 +501,8 @@ def exhaustive_pairs(names: list[str]) -> list[tuple[str, str]]:
 
 
 def _stamp(features_path: Path, names: list[str], conf: dict) -> dict:
-    """What the outputs are computed from (the features file by size and mtime_ns), as JSON."""
+    """What the outputs are computed from (the features file by size and mtime_ns), as JSON.
+    The written stamp adds the features' content digest (``features.sha1``)."""
     stat = features_path.stat()
     stamp = {
         "features": {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns},
@@ -513,17 +514,32 @@ def _stamp(features_path: Path, names: list[str], conf: dict) -> dict:
     )
 
 
-def _outputs_current(paths: dict[str, Path], stamp: dict) -> bool:
+def _outputs_current(paths: dict[str, Path], stamp: dict, features_path: Path) -> bool:
+    """Whether the outputs were computed from ``stamp``. Where only the features file's size or
+    time differ, its content decides (then the stamp takes the new size and time)."""
     if not all(p.is_file() for p in paths.values()):
         return False
     try:
-        if json.loads(paths["stamp"].read_text()) != stamp:
-            return False
+        stored = json.loads(paths["stamp"].read_text())
         shape = np.load(paths["overlap"], mmap_mode="r").shape
     except (ValueError, OSError):
         return False
+    if not isinstance(stored, dict) or not isinstance(stored.get("features"), dict):
+        return False
+    digest = stored["features"].pop("sha1", None)
+    if stored != stamp:
+        others = [k for k in set(stored) | set(stamp) if k != "features"]
+        if digest is None or any(stored.get(k) != stamp.get(k) for k in others):
+            return False
+        if features_digest(features_path, stamp["names"]) != digest:
+            return False
+        atomic_write(paths["stamp"], _stamp_text(stamp, digest))
     n = len(stamp["names"])
     return shape == (n, n) and paths["images"].read_text().splitlines() == stamp["names"]
+
+
+def _stamp_text(stamp: dict, digest: str) -> str:
+    return json.dumps({**stamp, "features": {**stamp["features"], "sha1": digest}}, indent=1)
 
 
 def given_overlap(overlap_path: Path, names_path: Path | None, names: list[str]) -> np.ndarray:
@@ -580,9 +596,10 @@ def run(
 
     Writes ``overlap.npy`` (N, N) float32, ``images.txt`` (its row order), ``pairs.txt`` (the
     pairs to match, hloc format: :func:`pairs_to_match`) and ``overlap.json`` (what they were
-    computed from: the features file's size and mtime_ns, the image names, the conf). Skips the
-    work when all four exist and the stamp matches, unless ``overwrite``. With ``overlap_path``
-    the co-visibility is the user's (:func:`given_overlap`) instead of the estimate; the pairs to
+    computed from: the features file's size, mtime_ns and content digest, the image names, the
+    conf). Skips the work when all four exist and the stamp matches (a features file whose time
+    changed but not its content matches), unless ``overwrite``. With ``overlap_path`` the
+    co-visibility is the user's (:func:`given_overlap`) instead of the estimate; the pairs to
     match are then all pairs up to ``exhaustive_below`` images, else those with
     ``O >= min_overlap``.
     """
@@ -604,7 +621,7 @@ def run(
     stamp = _stamp(features_path, names, conf)
     if given is not None:
         stamp["given"] = {"overlap": _file_stamp(overlap_path), "names": _file_stamp(names_path)}
-    if not overwrite and _outputs_current(paths, stamp):
+    if not overwrite and _outputs_current(paths, stamp, features_path):
         return paths
     out_dir.mkdir(parents=True, exist_ok=True)
     paths["stamp"].unlink(missing_ok=True)  # written last: a run cut short is redone
@@ -625,5 +642,6 @@ def run(
     # tracks of a long shot reach far along it, and every co-visible pair would be many)
     extend = conf["min_overlap"] if conf["sequential_window"] is None else np.inf
     write_pairs(paths["pairs"], pairs_to_match(overlap, names, candidates, extend))
-    atomic_write(paths["stamp"], json.dumps(stamp, indent=1))
+    digest = features_digest(features_path, names)
+    atomic_write(paths["stamp"], _stamp_text(stamp, digest))
     return paths

@@ -202,6 +202,13 @@ def test_photos_removed_replaced_added_between_runs(six_images, tmp_path, monkey
     os.utime(photos / "001.png")
     result = cli("reconstruct", photos, out, *FAST)
     assert result.exit_code == 0 and "since the last run" not in result.output
+    # ... nor when a later stage is (the features file restamps the photo, its features stay,
+    # so the overlap stage keeps its files)
+    kept = {name: (out / name).stat().st_mtime_ns for name in ("overlap.npy", "matches.h5")}
+    os.utime(photos / "003.png")
+    result = cli("reconstruct", photos, out, *FAST, "--mapper", "global")
+    assert result.exit_code == 0 and "since the last run" not in result.output
+    assert {name: (out / name).stat().st_mtime_ns for name in kept} == kept
 
 
 def _same_matches(out, fresh) -> None:

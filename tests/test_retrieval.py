@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from pathlib import Path
@@ -380,8 +381,15 @@ def test_run_writes_and_skips(tmp_path):
     assert redone()
 
     edit_pairs()
-    stat = features.stat()  # the features rewritten (here: only their time changed): redo
+    stat = features.stat()  # the features file touched, its content the same: kept
     os.utime(features, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1))
+    assert not redone()
+    assert json.loads(paths["stamp"].read_text())["features"]["mtime_ns"] == stat.st_mtime_ns + 1
+    with h5py.File(features, "a") as fd:  # a photo's record restamped (attributes only): kept
+        fd[names[0]].attrs["source_mtime_ns"] = 7
+    assert not redone()
+    with h5py.File(features, "a") as fd:  # one keypoint moved: redo
+        fd[names[2]]["keypoints"][0, 0] += 0.5
     assert redone()
     edit_pairs()
     assert not redone()
