@@ -8,6 +8,11 @@ benchmark's test for real scenes). Printed per run: pairs, matches, correct, wro
 and against the first method, the change in correct and in wrong matches. The methods of a
 scene must share features (``--reuse-features``) for the counts to compare.
 
+With ``--pose-seeds N`` each pair's matches are also verified as the quadruplet benchmark
+verifies them (COLMAP's two-view geometry with the true camera, N RANSAC seeds) and the
+relative poses' AUC@5/10/20 against the true ones is printed: what the matches give before
+the mapper (a pair with fewer than 15 inliers counts as failed).
+
     .venv/bin/python benchmarks/bench_match_precision.py --work out/bench \\
         --scenes fountain-P11 Herz-Jesus-P8 templeRing \\
         --methods disk_lightglue disk_comatcher disk_comatcher_v2w98
@@ -18,29 +23,38 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from bench_quadruplets import correct_matches
+import numpy as np
+from bench_quadruplets import camera, correct_matches, pose_error
 from bench_reconstruct import REAL_SCENES
 from bench_sfm_seeds import scene_folder
 
+from groupmatch.colmap_db import verify_pair
+from groupmatch.evaluate import pose_auc
 from groupmatch.io import read_features, read_matches_of_pairs, read_pairs
 from groupmatch.synthetic.geometry import load_ground_truth
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_counts(run: Path, gt: dict, px: float) -> tuple[int, int, int]:
-    """(pairs, matches, correct) over the pairs of one run."""
+def run_counts(run: Path, gt: dict, px: float, pose_seeds: int = 0) -> tuple[int, int, int, list]:
+    """(pairs, matches, correct, pose errors) over the pairs of one run; the errors (degrees,
+    ``pose_seeds`` a pair) of the pairs' verified relative poses, empty when 0 seeds."""
     pairs = read_pairs(run / "pairs.txt")
     names = {n for p in pairs for n in p}
     keypoints = {n: read_features(run / "features.h5", n)["keypoints"] for n in names}
     matches = correct = 0
+    errors = []
     for (a, b), (idx, _) in zip(
         pairs, read_matches_of_pairs(run / "matches.h5", pairs), strict=True
     ):
         x0, x1 = keypoints[a][idx[:, 0]], keypoints[b][idx[:, 1]]
         matches += len(idx)
         correct += int(correct_matches(x0, x1, gt[a], gt[b], None, px).sum())
-    return len(pairs), matches, correct
+        for seed in range(pose_seeds):
+            cams = camera(gt[a]), camera(gt[b])
+            tvg = verify_pair(cams[0], keypoints[a], cams[1], keypoints[b], idx, seed=seed)
+            errors.append(pose_error(tvg, gt[a], gt[b]))
+    return len(pairs), matches, correct, errors
 
 
 def main() -> None:
@@ -51,14 +65,18 @@ def main() -> None:
     parser.add_argument(
         "--px", type=float, default=3.0, help="epipolar distance of a correct match"
     )
+    parser.add_argument(
+        "--pose-seeds", type=int, default=0, help="RANSAC seeds a pair for the pose AUC (0: none)"
+    )
     args = parser.parse_args()
+    poses = " pair-pose AUC@5 / 10 / 20 |" if args.pose_seeds else ""
 
     print(f"symmetric epipolar distance < {args.px} px under the true cameras, all pairs matched")
     print(
         "| scene | method | pairs | matches | correct | wrong | precision % "
-        f"| correct vs {args.methods[0]} | wrong vs {args.methods[0]} |"
+        f"| correct vs {args.methods[0]} | wrong vs {args.methods[0]} |{poses}"
     )
-    print("|" + "---|" * 9)
+    print("|" + "---|" * (9 + bool(poses)))
     for scene in args.scenes:
         gt = load_ground_truth(scene_folder(args.work, scene))
         base = None
@@ -67,7 +85,7 @@ def main() -> None:
             if not (run / "matches.h5").is_file():
                 print(f"| {scene} | {method} | (no run in {run}) |")
                 continue
-            pairs, matches, correct = run_counts(run, gt, args.px)
+            pairs, matches, correct, errors = run_counts(run, gt, args.px, args.pose_seeds)
             wrong = matches - correct
             base = base or (correct, wrong)
             change = [
@@ -76,7 +94,12 @@ def main() -> None:
             ]
             print(
                 f"| {scene} | {method} | {pairs} | {matches} | {correct} | {wrong} | "
-                f"{100 * correct / max(matches, 1):.2f} | {change[0]} | {change[1]} |",
+                f"{100 * correct / max(matches, 1):.2f} | {change[0]} | {change[1]} |"
+                + (
+                    " " + " / ".join(f"{v:.2f}" for v in pose_auc(np.array(errors))) + " |"
+                    if poses
+                    else ""
+                ),
                 flush=True,
             )
 
