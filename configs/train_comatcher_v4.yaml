@@ -59,6 +59,10 @@ data:
                                    # 1518 more unmatched, 0.5% visible by depth (1.1: 1679,
                                    # 0.7%; 1.5: 874, 0.8%)
     lookalikes: 40                 # look-alike groups per scene beyond max_groups
+    # and their unlabelled points unmatched in training: a look-alike source's labels reach
+    # 1-5% of its keypoints (kangaroo, milk, bird-carving: median 105, 29, 26 of 2048), and of
+    # those 25141 labelled keypoints none is a match
+    lookalike_negatives: true
     # reference reconstructions of the sets without gt/. COLMAP's SIFT points alone label few
     # DISK matches (6 a pair on statue-of-liberty, 44 on south-building), so DISK points
     # triangulated with the model's cameras held fixed are added, as the gt scenes have them

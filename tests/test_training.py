@@ -415,3 +415,64 @@ def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():
     assert len(capped) == 1 and capped[0] in groups
     within = np.triu(cov >= 0.1, 1)  # the pipeline matches only co-visible pairs
     assert lookalike_groups(cov, within, np.random.default_rng(0), (2, 3), (0.1, 0.7), 10) == []
+
+
+def test_lookalike_negatives_label_a_lookalike_sources_ignored_points_unmatched():
+    """Target 0 with sources 1 (co-visible) and 2 (a look-alike): with the setting on, source
+    2's ignored points and the target's against it become unmatched; a match whose partner is
+    cut by max_keypoints stays ignored, and source 1 keeps its labels."""
+    from groupmatch.training.batching import group_batch
+
+    rng = np.random.default_rng(0)
+
+    def image(n, scores):
+        return {
+            "keypoints": torch.from_numpy(rng.uniform(0, 100, (n, 2)).astype(np.float32)),
+            "descriptors": torch.from_numpy(rng.normal(size=(n, 8)).astype(np.float32)),
+            "scores": torch.tensor(scores, dtype=torch.float32),
+            "image_size": torch.tensor([100, 100]),
+        }
+
+    scene = {"features": [image(4, [4, 3, 2, 1]), image(3, [1, 1, 1]), image(5, [5, 4, 3, 2, 1])]}
+    group = {
+        "target": 0,
+        "sources": [1, 2],
+        "labels0": [torch.tensor([0, -2, -1]), torch.tensor([-2, 3, -1, -2, 1])],
+        "labels1": [torch.tensor([0, -2, -2, -1]), torch.tensor([-2, 4, -2, 1])],
+        "track_ids": [torch.tensor([-1, -1, -1]), torch.tensor([-1] * 5)],
+        "lookalike": [False, True],
+    }
+    plain = group_batch(scene, group)
+    dense = group_batch(scene, group, lookalike_negatives=True)
+    assert plain["labels0"].tolist() == [[0, -2, -1, -2, -2], [-2, 3, -1, -2, 1]]
+    assert dense["labels0"].tolist() == [[0, -2, -1, -2, -2], [-1, 3, -1, -1, 1]]  # pads stay
+    assert dense["labels1"].tolist() == [[0, -2, -2, -1], [-1, 4, -1, 1]]
+    # each image keeps its 3 best points: the match 2:1-0:3 and 0:1-2:4 lose a partner
+    cut = group_batch(scene, group, max_keypoints=3, lookalike_negatives=True)
+    assert cut["labels0"][1].tolist() == [-1, -2, -1]
+    assert cut["labels1"][1].tolist() == [-1, -2, -1]
+    # what the training loop passes: off unless data.real.lookalike_negatives
+    from groupmatch.training.real import real_conf
+
+    assert real_conf({})["lookalike_negatives"] is False
+    assert real_conf({"real": {"lookalike_negatives": True}})["lookalike_negatives"] is True
+
+
+def test_training_passes_lookalike_negatives_to_the_batches(tmp_path, monkeypatch):
+    import groupmatch.training.train as train_module
+
+    seen = []
+    batch = train_module.group_batch
+
+    def recording(scene, group, max_keypoints, negatives):
+        seen.append(negatives)
+        return batch(scene, group, max_keypoints, negatives)
+
+    monkeypatch.setattr(train_module, "group_batch", recording)
+    path = Path(_tiny_config(tmp_path, "n"))
+    conf = yaml.safe_load(path.read_text())
+    conf["data"]["real"] = {"lookalike_negatives": True}
+    conf["optim"]["steps"] = 1
+    path.write_text(yaml.safe_dump(conf))
+    train(path, progress=False)
+    assert seen == [True]

@@ -69,11 +69,16 @@ def _remap(labels: np.ndarray, keep: np.ndarray | None, keep_other: np.ndarray |
 
 
 def group_batch(
-    scene: dict, group: dict, max_keypoints: int | None = None
+    scene: dict,
+    group: dict,
+    max_keypoints: int | None = None,
+    lookalike_negatives: bool = False,
 ) -> dict[str, torch.Tensor]:
     """CoMatcher inputs of one group plus its labels, padded like the inputs:
     ``labels0`` (M, N) long (-2 on padding), ``labels1`` (M, T) long. With ``max_keypoints``
-    each image keeps only its highest-scoring keypoints (labels and tracks follow)."""
+    each image keeps only its highest-scoring keypoints (labels and tracks follow). With
+    ``lookalike_negatives`` the ignored keypoints of a look-alike source (the group's
+    ``lookalike`` flags), and the target's against it, are unmatched (-1)."""
     feats = scene["features"]
     t_idx = group["target"]
     keep_t = top_keypoints(feats[t_idx]["scores"], max_keypoints)
@@ -87,15 +92,17 @@ def group_batch(
     ]
     data = group_inputs(target, sources, tracks)
     m, n = data["keypoints_s"].shape[:2]
+    negatives = (group.get("lookalike") or [False] * m) if lookalike_negatives else [False] * m
     labels0 = torch.full((m, n), -2, dtype=torch.long)
     labels1 = []
     for k, s in enumerate(group["sources"]):
-        lab0 = _remap(group["labels0"][k].numpy(), keep_s[k], keep_t, n_t)
+        raw0, raw1 = group["labels0"][k].numpy(), group["labels1"][k].numpy()
+        if negatives[k]:  # before the keypoints are cut: a dropped partner stays ignored
+            raw0, raw1 = np.where(raw0 == -2, -1, raw0), np.where(raw1 == -2, -1, raw1)
+        lab0 = _remap(raw0, keep_s[k], keep_t, n_t)
         labels0[k, : len(lab0)] = torch.from_numpy(lab0)
         n_s = len(feats[s]["keypoints"])
-        labels1.append(
-            torch.from_numpy(_remap(group["labels1"][k].numpy(), keep_t, keep_s[k], n_s))
-        )
+        labels1.append(torch.from_numpy(_remap(raw1, keep_t, keep_s[k], n_s)))
     data["labels0"] = labels0
     data["labels1"] = torch.stack(labels1)
     return data

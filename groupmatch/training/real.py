@@ -102,6 +102,10 @@ default_real = {
     # (retrieval.run on the scene's features, kept in <cache>/<scene>/overlap) would match
     "lookalikes": 0,
     "lookalike_max_covisibility": 0.02,
+    # in training, a look-alike source's ignored keypoints (and the target's, against it) count
+    # as unmatched: the pair shares almost no points, and the labels reach only the few
+    # keypoints with a reference depth (batching.group_batch; the caches do not change)
+    "lookalike_negatives": False,
     "no_epipolar_scenes": [],  # only the point rule labels unmatched (a moving background)
     "groups_per_target": 1,
     # At most this many groups per scene, drawn evenly: a 184-photo scene does not outweigh a
@@ -386,10 +390,15 @@ def build_reference(scene: str, rconf: dict) -> Path:
     return gt_reference(src, out, refconf)
 
 
+def real_conf(dconf: dict) -> dict:
+    """``data.real`` of the data config ``dconf`` over :data:`default_real`."""
+    return {**default_real, **(dconf.get("real") or {})}
+
+
 def build_scene(scene: str, conf: dict, seed: int, progress: bool = True) -> Path:
     """Features, reference geometry and label cache of one real scene (each skipped when done).
     Returns the cache path."""
-    rconf = {**default_real, **(conf.get("real") or {})}
+    rconf = real_conf(conf)
     src = Path(rconf["datasets"]) / scene
     out = Path(rconf["cache"]) / scene
     cache = out / CACHE
@@ -529,7 +538,7 @@ def scene_seed(rconf: dict, scene: str) -> int:
 def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
     """Build (or reuse) the label caches of the real scenes of ``split`` (``data.real.
     {split}_scenes``); returns their paths."""
-    rconf = {**default_real, **(conf.get("real") or {})}
+    rconf = real_conf(conf)
     scenes = list(rconf[f"{split}_scenes"])
     if not scenes:
         raise GroupmatchError(f"data.real.{split}_scenes is empty: name the scenes of the split")

@@ -47,6 +47,7 @@ from .model import (
     set_trainable,
     trainable_state_dict,
 )
+from .real import real_conf
 from .records import save_atomic
 
 CHECKPOINT = "checkpoint.pt"
@@ -205,6 +206,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     kinds = sorted(items)
     share = np.array([float(conf["data"]["mix"].get(k, 0)) for k in kinds])
     share = share / share.sum()
+    negatives = bool(real_conf(conf["data"])["lookalike_negatives"])
 
     device = select_device(tconf.get("device") or "cpu")
     torch.manual_seed(tconf["seed"])
@@ -243,7 +245,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
         for _ in range(batch):  # gradients of the step's groups accumulate
             kind = kinds[int(rng.choice(len(kinds), p=share))] if len(kinds) > 1 else kinds[0]
             scene, group = items[kind][int(rng.integers(len(items[kind])))]
-            data = group_batch(scene, group, conf["data"]["max_keypoints"])
+            data = group_batch(scene, group, conf["data"]["max_keypoints"], negatives)
             data = {k: v.to(device) for k, v in data.items()}
             pred, layer_scores = forward_with_layers(model, data)
             losses = comatcher_loss(
