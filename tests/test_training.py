@@ -476,3 +476,31 @@ def test_training_passes_lookalike_negatives_to_the_batches(tmp_path, monkeypatc
     path.write_text(yaml.safe_dump(conf))
     train(path, progress=False)
     assert seen == [True]
+
+
+def test_curves_draw_the_lookalike_matches_where_the_log_has_them(tmp_path):
+    import json
+
+    import cv2
+
+    from groupmatch.training.curves import plot_log
+
+    def val(step, lookalike=None):
+        real = {"auc@5": 40.0 + step / 100, "precision": 80.0, "recall": 60.0}
+        if lookalike is not None:
+            real["lookalike_matches_per_pair"] = lookalike
+        return {"step": step, "val": {"score": real["auc@5"], "real": real}}
+
+    train_rows = [{"step": s, "nll": 1.0 / s, "conf": 0.1} for s in (1, 2, 3)]
+    for name, extra in (("plain", None), ("lookalike", 30.0)):
+        rows = train_rows + [val(0, extra), val(200, extra and extra / 2)]
+        rows[3]["lightglue"] = {"real": val(0, extra)["val"]["real"]}
+        log = tmp_path / f"{name}.jsonl"
+        log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        image = cv2.imread(str(plot_log(log, tmp_path / f"{name}.png")))
+        rows_of_panels = 3 if extra else 2
+        assert image.shape[:2] == (260 * rows_of_panels, 840)
+        if extra:  # the fifth panel has curves (coloured pixels), the sixth is blank
+            fifth, sixth = image[520:, :420], image[520:, 420:]
+            assert (fifth.max(2) - fifth.min(2) > 60).sum() > 100
+            assert (sixth == 255).all()

@@ -1,6 +1,7 @@
 """Training curves from ``log.jsonl``: loss terms, and each validation kind's AUC@5, precision
-and recall, with adaptive LightGlue's on the same groups as a flat line where the log has it,
-drawn into one PNG (``curves.png`` beside the log)."""
+and recall (and the matches predicted on look-alike pairs, where the log has them), with
+adaptive LightGlue's on the same groups as a flat line where the log has it, drawn into one PNG
+(``curves.png`` beside the log), two panels a row."""
 
 from __future__ import annotations
 
@@ -72,21 +73,25 @@ def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
     ]
     kinds = sorted({k for r in val for k, v in r["val"].items() if isinstance(v, dict)})
     reference = next((r["lightglue"] for r in val if "lightglue" in r), {})
-    for metric in ("auc@5", "precision", "recall"):
-        series = {
-            kind: (
-                [r["step"] for r in val if kind in r["val"]],
-                [r["val"][kind][metric] for r in val if kind in r["val"]],
-            )
-            for kind in kinds
-        }
+    metrics = ["auc@5", "precision", "recall"]
+    lookalike = "lookalike_matches_per_pair"
+    if any(lookalike in v for r in val for v in r["val"].values() if isinstance(v, dict)):
+        metrics.append(lookalike)
+    for metric in metrics:
+        series = {}
         for kind in kinds:
-            if kind in reference and series[kind][0]:
+            found = [r for r in val if metric in r["val"].get(kind, {})]
+            series[kind] = ([r["step"] for r in found], [r["val"][kind][metric] for r in found])
+        series = {k: v for k, v in series.items() if v[0] or metric != lookalike}
+        for kind in list(series):
+            if metric in reference.get(kind, {}) and series[kind][0]:
                 span = [min(series[kind][0]), max(series[kind][0])]
                 series[f"{kind}, LightGlue"] = (span, [reference[kind][metric]] * 2)
         panels.append(draw_curves(series, f"validation {metric}"))
-    top, bottom = np.concatenate(panels[:2], 1), np.concatenate(panels[2:], 1)
-    return write_png(png_path, np.concatenate([top, bottom], 0))
+    if len(panels) % 2:
+        panels.append(np.full_like(panels[0], 255))
+    rows = [np.concatenate(panels[k : k + 2], 1) for k in range(0, len(panels), 2)]
+    return write_png(png_path, np.concatenate(rows, 0))
 
 
 __all__ = ["late_trend", "plot_log", "read_log", "trend_message"]
