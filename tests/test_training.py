@@ -388,6 +388,35 @@ def test_a_config_mix_replaces_the_default_mix(tmp_path):
     assert data["overlap_kind"] == "pixel"  # the rest of data still merges with the defaults
 
 
+def test_a_misspelt_training_setting_is_named(tmp_path):
+    from click.testing import CliRunner
+
+    from groupmatch.errors import GroupmatchError
+    from groupmatch_cli.main import main
+
+    path = tmp_path / "c.yaml"
+    for given, message in [
+        ({"data": {"real": {"lookalike_negative": True}}},
+         "unknown setting data.real.lookalike_negative (did you mean lookalike_negatives?)"),
+        ({"optim": {"lrr": 1e-4}}, "unknown setting optim.lrr (did you mean lr?)"),
+        ({"data": {"homography": {"seeds": 1}}},
+         "unknown setting data.homography.seeds (did you mean seed?)"),
+    ]:  # fmt: skip
+        path.write_text(yaml.safe_dump(given))
+        with pytest.raises(GroupmatchError) as err:
+            load_config(path)
+        assert str(err.value) == f"{path}: {message}"
+    # the model's own keys (passed to CoMatcher) are settings too
+    path.write_text(yaml.safe_dump({"model": {"theta": "lightglue", "flash": False}}))
+    assert load_config(path)["model"]["theta"] == "lightglue"
+    path.write_text(yaml.safe_dump({"train": {"out_dirr": "x"}}))
+    result = CliRunner().invoke(main, ["train", "--config", str(path)])
+    assert result.exit_code != 0 and "Traceback" not in result.output
+    assert result.output.strip().splitlines()[-1] == (
+        f"error: {path}: unknown setting train.out_dirr (did you mean out_dir?)"
+    )
+
+
 def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():
     """Views 0-2 see one side, 3-4 the other; the pipeline matches 0-3, 1-3 and 0-4 across (a
     symmetric object). Each look-alike pair gives a group: the look-alike with the views

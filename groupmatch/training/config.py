@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import difflib
 from pathlib import Path
 
 import yaml
@@ -97,7 +98,31 @@ def load_config(path: Path | str, overrides: dict | None = None) -> dict:
             f"Unknown sections in {path}: {', '.join(sorted(unknown))} "
             f"(expected {', '.join(default_config)})."
         )
+    check_settings(user, path)
     return _merge(_merge(default_config, user), overrides or {})
 
 
-__all__ = ["default_config", "load_config"]
+def check_settings(user: dict, path: Path | str) -> None:
+    """A setting the training does not know (a typo would otherwise leave the default in
+    place without a word) is a GroupmatchError naming it, with the nearest known one."""
+    from .homography import default_homography
+    from .model import MODEL_KEYS
+    from .real import default_real
+
+    data = user.get("data") if isinstance(user.get("data"), dict) else {}
+    sections = [(name, user[name], set(defaults)) for name, defaults in default_config.items()
+                if isinstance(user.get(name), dict)]  # fmt: skip
+    sections += [
+        (f"data.{name}", data[name], set(defaults))
+        for name, defaults in (("real", default_real), ("homography", default_homography))
+        if isinstance(data.get(name), dict)
+    ]
+    for where, given, known in sections:
+        known |= set(MODEL_KEYS) if where == "model" else set()
+        for key in sorted(set(given) - known):
+            near = difflib.get_close_matches(key, sorted(known), n=1)
+            hint = f"did you mean {near[0]}?" if near else f"known: {', '.join(sorted(known))}"
+            raise GroupmatchError(f"{path}: unknown setting {where}.{key} ({hint})")
+
+
+__all__ = ["check_settings", "default_config", "load_config"]

@@ -40,6 +40,10 @@ default_homography = {
     "noise": 6.0,  # largest Gaussian noise sigma, grey levels
     "blur": 1.5,  # largest Gaussian blur sigma, pixels
     "min_matches": 30,  # true matches a source needs with the target
+    "train_photos": None,  # photos of each split that give a scene (None: all)
+    "val_photos": None,
+    "seed": 5000,  # of the first training photo's warps (validation: + 100000)
+    "features": None,  # None: data.features
 }
 
 _SHIFT = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]], np.float64)  # OpenCV -> COLMAP pixels
@@ -196,11 +200,11 @@ def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
     if not conf["textures"]:
         raise GroupmatchError("Homography groups need photos: set data.textures.")
     photos = split_photos(conf, split)
-    count = hconf.get(f"{split}_photos")
+    count = hconf[f"{split}_photos"]
     photos = photos if count is None else photos[: int(count)]
     features = dict(hconf.get("features") or conf["features"])
     root = Path(conf["root"]) / f"homography_{split}"
-    seed0 = int(hconf.get("seed", 5000)) + (0 if split == "train" else 100000)
+    seed0 = int(hconf["seed"]) + (0 if split == "train" else 100000)
     out = []
     for k, photo in enumerate(photos):
         out.append(build_photo_scene(root / f"{k:04d}", photo, seed0 + k, conf, hconf, features))
