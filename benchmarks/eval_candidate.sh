@@ -1,0 +1,100 @@
+#!/bin/bash
+# A trained multi-view file against adaptive LightGlue and the shipped default, as issue 28
+# judges one: the quadruplets of the real validation scenes, SfM on their wide-baseline subsets
+# and on the whole sets (tuning split), matches before verification, then the reported Strecha
+# scenes and speed. Each step writes out/bench/eval_TAG/STEP.md and is skipped when that exists
+# (delete it to redo the step), so the script resumes after a session ends.
+#
+#   bash benchmarks/eval_candidate.sh out/training/v4/run/comatcher_mv_best.pt v4 [0.95]
+#
+# The file is first exported as the shipped one is (fp16, compact, the depth threshold given:
+# out/training/TAG/export/TAG_dDD.pt). Runs go to out/bench/runs/<scene>/disk_comatcher_TAG-dDD;
+# the shipped default's runs are disk_comatcher_real-d95 (subsets, Strecha) and disk_comatcher.
+set -u
+cd "$(dirname "$0")/.."
+W=${1:?the best.pt of a training run}
+TAG=${2:?a name for the candidate, e.g. v4}
+DEPTH=${3:-0.95}
+[ -f "$W" ] || { echo "$W does not exist: pass a training run's best file"; exit 2; }
+export PYTHONUNBUFFERED=1
+PY=.venv/bin/python
+B="$PY benchmarks"
+E=out/bench/eval_$TAG; mkdir -p "$E"
+D=d${DEPTH#0.}
+F=out/training/$TAG/export/${TAG}_$D.pt
+SUFFIX=$TAG-$D
+SHIPPED=groupmatch/weights/comatcher_disk.pt
+if [ ! -f "$F" ]; then
+  mkdir -p "$(dirname "$F")"
+  $PY -c "from pathlib import Path; from groupmatch.models.comatcher import CoMatcher; \
+from groupmatch.training.train import export_weights; \
+export_weights(CoMatcher(mv_weights='$W', depth_confidence=$DEPTH), Path('$F'))" || exit 1
+fi
+step() { if [ -f "$E/$1.md" ]; then echo "$1 kept"; return 1; fi; echo "$1 start $(date)"; }
+finish() {  # finish STEP RC: the table goes in place only when the step worked
+  if [ "$2" = 0 ]; then mv "$E/$1.tmp" "$E/$1.md"; fi
+  echo "$1 rc=$2 $(date)"
+}
+if step quads; then
+  $B/bench_quadruplets.py --split real-val --threads 2 --comatcher \
+    "{\"mv_weights\": \"$SHIPPED\"}" "{\"mv_weights\": \"$F\"}" > "$E/quads.tmp" 2> "$E/quads.err"
+  finish quads $?
+fi
+if step sfm; then  # LightGlue again first: its matching time and the file's back to back
+  $B/bench_reconstruct.py --scenes milk-wide kangaroo-wide --methods disk+lightglue disk+comatcher \
+    --reuse-features --weights "$F" --correlation --suffix "$SUFFIX" --work out/bench \
+    --json "$E/sfm.json" > "$E/sfm.tmp" 2> "$E/sfm.err"
+  finish sfm $?
+fi
+if step seeds; then
+  $B/bench_sfm_seeds.py --work out/bench --scenes milk-wide kangaroo-wide --seeds 0 1 2 \
+    --methods disk_lightglue disk_comatcher_real-d95 "disk_comatcher_$SUFFIX" \
+    --json "$E/seeds.json" > "$E/seeds.tmp" 2> "$E/seeds.err"
+  finish seeds $?
+fi
+for scenes in "milk-wide kangaroo-wide" "fountain-P11 Herz-Jesus-P8"; do
+  name=precision-${scenes%%-*}
+  if step "$name"; then
+    # shellcheck disable=SC2086
+    $B/bench_match_precision.py --work out/bench --scenes $scenes --pose-seeds 20 \
+      --methods disk_lightglue disk_comatcher_real-d95 "disk_comatcher_$SUFFIX" \
+      > "$E/$name.tmp" 2> "$E/$name.err"
+    finish "$name" $?
+  fi
+done
+if step strecha; then
+  $B/bench_reconstruct.py --scenes fountain-P11 Herz-Jesus-P8 --methods disk+lightglue disk+comatcher \
+    --reuse-features --weights "$F" --correlation --suffix "$SUFFIX" --work out/bench \
+    --json "$E/strecha.json" > "$E/strecha.tmp" 2> "$E/strecha.err"
+  finish strecha $?
+fi
+if step strecha-seeds; then
+  $B/bench_sfm_seeds.py --work out/bench --scenes fountain-P11 Herz-Jesus-P8 --seeds 0 1 2 \
+    --methods disk_lightglue disk_comatcher_real-d95 "disk_comatcher_$SUFFIX" \
+    --json "$E/strecha-seeds.json" > "$E/strecha-seeds.tmp" 2> "$E/strecha-seeds.err"
+  finish strecha-seeds $?
+fi
+# the whole validation sets as collections (43 and 29 photos; most of milk's pipeline pairs are
+# look-alikes, statue-of-liberty's failure): LightGlue and the shipped default, then the file
+if step all-base; then
+  $B/bench_reconstruct.py --scenes milk-all kangaroo-all --methods disk+lightglue disk+comatcher \
+    --work out/bench --json "$E/all-base.json" > "$E/all-base.tmp" 2> "$E/all-base.err"
+  finish all-base $?
+fi
+if step all; then
+  $B/bench_reconstruct.py --scenes milk-all kangaroo-all --methods disk+comatcher --reuse-features \
+    --weights "$F" --correlation --suffix "$SUFFIX" --work out/bench \
+    --json "$E/all.json" > "$E/all.tmp" 2> "$E/all.err"
+  finish all $?
+fi
+if step all-seeds; then
+  $B/bench_sfm_seeds.py --work out/bench --scenes milk-all kangaroo-all --seeds 0 1 2 \
+    --methods disk_lightglue disk_comatcher "disk_comatcher_$SUFFIX" \
+    --json "$E/all-seeds.json" > "$E/all-seeds.tmp" 2> "$E/all-seeds.err"
+  finish all-seeds $?
+fi
+if step speed; then
+  $B/bench_comatcher_speed.py --points 1024 2048 --sources 3 4 --repeats 5 \
+    --weights "$F" "$SHIPPED" > "$E/speed.tmp" 2> "$E/speed.err"
+  finish speed $?
+fi
