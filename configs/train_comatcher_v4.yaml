@@ -60,8 +60,8 @@ data:
                                    # 0.7%; 1.5: 874, 0.8%)
     lookalikes: 40                 # look-alike groups per scene beyond max_groups
     # and their unlabelled points unmatched in training: a look-alike source's labels reach
-    # 1-5% of its keypoints (kangaroo, milk, bird-carving: median 105, 29, 26 of 2048), and of
-    # those 25141 labelled keypoints none is a match
+    # 1-5% of its keypoints in most scenes (kangaroo, milk, bird-carving: median 105, 29, 26 of
+    # 2048), and of the 230137 they label in the eleven caches 184 are matches (0.08%)
     lookalike_negatives: true
     # reference reconstructions of the sets without gt/. COLMAP's SIFT points alone label few
     # DISK matches (6 a pair on statue-of-liberty, 44 on south-building), so DISK points
