@@ -202,7 +202,7 @@ def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
     photos = split_photos(conf, split)
     count = hconf[f"{split}_photos"]
     photos = photos if count is None else photos[: int(count)]
-    features = dict(hconf.get("features") or conf["features"])
+    features = dict(hconf["features"] or conf["features"])
     root = Path(conf["root"]) / f"homography_{split}"
     seed0 = int(hconf["seed"]) + (0 if split == "train" else 100000)
     out = []
