@@ -50,9 +50,9 @@ def run_counts(run: Path, gt: dict, px: float, pose_seeds: int = 0) -> tuple[int
         x0, x1 = keypoints[a][idx[:, 0]], keypoints[b][idx[:, 1]]
         matches += len(idx)
         correct += int(correct_matches(x0, x1, gt[a], gt[b], None, px).sum())
+        cam_a, cam_b = (camera(gt[a]), camera(gt[b])) if pose_seeds else (None, None)
         for seed in range(pose_seeds):
-            cams = camera(gt[a]), camera(gt[b])
-            tvg = verify_pair(cams[0], keypoints[a], cams[1], keypoints[b], idx, seed=seed)
+            tvg = verify_pair(cam_a, keypoints[a], cam_b, keypoints[b], idx, seed=seed)
             errors.append(pose_error(tvg, gt[a], gt[b]))
     return len(pairs), matches, correct, errors
 

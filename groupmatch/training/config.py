@@ -92,22 +92,24 @@ def load_config(path: Path | str, overrides: dict | None = None) -> dict:
     if not path.is_file():
         raise GroupmatchError(f"Training config {path} does not exist.")
     user = yaml.safe_load(path.read_text()) or {}
+    check_settings(user, path)
+    return _merge(_merge(default_config, user), overrides or {})
+
+
+def check_settings(user: dict, path: Path | str) -> None:
+    """A section or setting the training does not know (a typo would otherwise leave the
+    default in place without a word) is a GroupmatchError naming it, with the nearest known
+    one."""
+    from .homography import default_homography
+    from .model import MODEL_KEYS
+    from .real import default_real
+
     unknown = set(user) - set(default_config)
     if unknown:
         raise GroupmatchError(
             f"Unknown sections in {path}: {', '.join(sorted(unknown))} "
             f"(expected {', '.join(default_config)})."
         )
-    check_settings(user, path)
-    return _merge(_merge(default_config, user), overrides or {})
-
-
-def check_settings(user: dict, path: Path | str) -> None:
-    """A setting the training does not know (a typo would otherwise leave the default in
-    place without a word) is a GroupmatchError naming it, with the nearest known one."""
-    from .homography import default_homography
-    from .model import MODEL_KEYS
-    from .real import default_real
 
     data = user.get("data") if isinstance(user.get("data"), dict) else {}
     sections = [(name, user[name], set(defaults)) for name, defaults in default_config.items()
