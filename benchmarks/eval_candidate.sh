@@ -35,6 +35,12 @@ finish() {  # finish STEP RC: the table goes in place only when the step worked
   if [ "$2" = 0 ]; then mv "$E/$1.tmp" "$E/$1.md"; fi
   echo "$1 rc=$2 $(date)"
 }
+if step base; then  # the shipped default's runs the later steps compare with (a new out/ lacks them)
+  $B/bench_reconstruct.py --scenes milk-wide kangaroo-wide fountain-P11 Herz-Jesus-P8 \
+    --methods disk+lightglue disk+comatcher --reuse-features --weights "$SHIPPED" --correlation \
+    --suffix real-d95 --work out/bench --json "$E/base.json" > "$E/base.tmp" 2> "$E/base.err"
+  finish base $?
+fi
 if step quads; then
   $B/bench_quadruplets.py --split real-val --threads 2 --comatcher \
     "{\"mv_weights\": \"$SHIPPED\"}" "{\"mv_weights\": \"$F\"}" > "$E/quads.tmp" 2> "$E/quads.err"

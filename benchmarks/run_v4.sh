@@ -1,0 +1,23 @@
+#!/bin/bash
+# CoMatcher version 4 from a bare checkout to its evaluation, in one resumable command: version 3
+# put in place as the starting file, then `groupmatch train` (it builds what it lacks: version
+# 2's synthetic and homography caches, each real scene's features, reference and labels; then
+# 3000 steps, checkpoints every 20), then benchmarks/eval_candidate.sh on the best file. Every
+# step skips what is done, so after a session ends the same command goes on; out/ is never
+# committed, and a new machine starts it again from the beginning (about 10 h on 2 cores).
+#
+#   setsid nohup bash benchmarks/run_v4.sh > out/logs/v4.log 2>&1 &
+set -eu
+cd "$(dirname "$0")/.."
+mkdir -p out/logs
+V3=out/training/v3/comatcher_disk_v3.pt
+if [ ! -f "$V3" ]; then  # the shipped file since 51f61fd (configs/train_comatcher_v4.yaml)
+  mkdir -p "$(dirname "$V3")"
+  git show 51f61fd:groupmatch/weights/comatcher_disk.pt > "$V3.tmp" && mv "$V3.tmp" "$V3"
+fi
+export PYTHONUNBUFFERED=1
+echo "training $(date)"
+.venv/bin/groupmatch train --config configs/train_comatcher_v4.yaml
+echo "evaluation $(date)"
+bash benchmarks/eval_candidate.sh out/training/v4/run/comatcher_mv_best.pt v4
+echo "done $(date)"
