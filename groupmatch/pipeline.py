@@ -20,7 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .colmap_db import build_database, cameras_by_name, check_camera, database_ok, parse_camera
+from .colmap_db import (
+    build_database,
+    cameras_by_name,
+    check_camera,
+    database_ok,
+    parse_camera,
+    verified_pairs,
+)
 from .config import (
     COMATCHER_WEIGHTS,
     UNTRAINED,
@@ -485,6 +492,10 @@ def _locked_reconstruct(image_dir, out_dir, config, names, known_camera, overwri
         if summary_path.exists() and (out_dir / "sparse").is_dir():
             done = json.loads(summary_path.read_text())
             done.pop("changes", None)  # that run's news, not this one's
+            if not done.get("num_models"):  # that run failed, and would again
+                raise no_model_error(
+                    image_dir, done["total"], done["pairs"], out_dir / "database.db"
+                )
             return done
         from .executor import make_executor
 
@@ -688,11 +699,7 @@ def _run_stages(
 
     write_report(out_dir, image_dir)
     if not models:
-        raise GroupmatchError(
-            f"no model could be built from the {plural(len(names), 'image')} of {image_dir}: "
-            "too few verified pairs; check that the photos overlap (see OUT/report.html)",
-            exit_code=1,
-        )
+        raise no_model_error(image_dir, len(names), len(matched), database_path)
     if len(models) > 1:
         logger.warning(
             "the images form %d separate models (%s images): written to %s/sparse/0..%d",
@@ -702,6 +709,28 @@ def _run_stages(
             len(models) - 1,
         )
     return summary
+
+
+def no_model_error(
+    image_dir: Path, num_images: int, num_pairs: int, database_path: Path
+) -> GroupmatchError:
+    """Why the mapper built no model, by the verified pairs of the database (15 inliers or
+    more, the mapper's minimum): too few to connect the photos, or enough but none with the
+    baseline to start a model."""
+    verified = len(verified_pairs(database_path, 15)) if database_path.is_file() else 0
+    head = f"no model could be built from the {plural(num_images, 'image')} of {image_dir}: "
+    if verified < num_images - 1:
+        why = (
+            f"only {verified} of {plural(num_pairs, 'pair')} verified (15 or more inliers), too "
+            "few to connect them; check that the photos overlap"
+        )
+    else:
+        why = (
+            f"{verified} of {plural(num_pairs, 'pair')} verified, but none has the baseline to "
+            "start a model: photos taken from one spot (a panorama) or copies of one photo, or "
+            "a wrong --camera-params"
+        )
+    return GroupmatchError(f"{head}{why} (see OUT/report.html)", exit_code=1)
 
 
 def extract_into(

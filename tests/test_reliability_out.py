@@ -258,3 +258,52 @@ def test_photos_removed_replaced_and_added_in_a_groupwise_run(tmp_path):
     _same_matches(tmp_path / "out", tmp_path / "fresh_added")
     assert summary["registered"] == same["registered"] == 12
     assert abs(summary["num_points3D"] - same["num_points3D"]) <= 0.01 * same["num_points3D"]
+
+
+def _write_views(folder, views):
+    import cv2
+
+    folder.mkdir()
+    for k, view in enumerate(views):
+        cv2.imwrite(str(folder / f"{k}.png"), view)
+    return folder
+
+
+def _texture(seed, shape=(240, 360, 3)):
+    import cv2
+
+    noise = np.random.default_rng(seed).random(shape) * 255
+    return cv2.GaussianBlur(noise.astype(np.uint8), (0, 0), 2)
+
+
+@pytest.mark.parametrize("kind", ["turned", "apart"])
+def test_no_model_says_why_and_a_rerun_fails_again(tmp_path, kind):
+    """Photos turned about the optical axis (one spot: no baseline) verify every pair but
+    start no model; photos of nothing in common verify none. Either way exit 1 with the
+    reason, and so does a rerun on the same OUT, which finds the stored run (it once exited 0
+    in silence)."""
+    if kind == "turned":
+        import cv2
+
+        photo = _texture(0, (400, 400, 3))
+        turned = [
+            cv2.warpAffine(photo, cv2.getRotationMatrix2D((200, 200), 6 * k, 1), (400, 400))
+            for k in range(4)
+        ]
+        views = [v[80:320, 40:360] for v in turned]
+    else:
+        views = [_texture(seed, (240, 320, 3)) for seed in range(4)]
+    images, out = _write_views(tmp_path / "images", views), tmp_path / "out"
+    head = f"error: no model could be built from the 4 images of {images}: "
+    expected = {
+        "turned": "6 of 6 pairs verified, but none has the baseline to start a model: photos "
+        "taken from one spot (a panorama) or copies of one photo, or a wrong --camera-params",
+        "apart": "only 0 of 6 pairs verified (15 or more inliers), too few to connect them; "
+        "check that the photos overlap",
+    }[kind]
+    for _ in range(2):
+        result = cli("reconstruct", images, out, *FAST)
+        assert result.exit_code == 1, result.output
+        assert result.output.strip().splitlines()[-1] == f"{head}{expected} (see OUT/report.html)"
+        assert result.exception is None or isinstance(result.exception, SystemExit)
+    assert json.loads((out / "summary.json").read_text())["num_models"] == 0
