@@ -16,6 +16,7 @@ import numpy as np
 from .errors import GroupmatchError
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
+VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mts", ".mpg", ".mpeg")
 MIN_SIDE = 64  # smaller images hold too few features to match
 
 
@@ -24,6 +25,12 @@ def list_images(image_dir: Path | str) -> list[str]:
 
     Links to folders are followed (once each); hidden files and folders are left out."""
     image_dir = Path(image_dir)
+    if image_dir.is_file() and image_dir.suffix.lower() in VIDEO_EXTENSIONS:
+        raise GroupmatchError(
+            f"image folder {image_dir} is a video: extract its frames into a folder first (e.g. "
+            f"ffmpeg -i {image_dir} -vf fps=2 frames/%05d.jpg), then reconstruct that folder "
+            "with --pairs sequential"
+        )
     if image_dir.is_file():
         raise GroupmatchError(
             f"image folder {image_dir} is a file: pass the folder that holds the photos"

@@ -46,6 +46,19 @@ def test_a_file_as_the_image_folder(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_a_video_as_the_image_folder_says_how_to_get_frames(tmp_path):
+    video = tmp_path / "walk.MP4"
+    video.write_bytes(b"not read")
+    result = run("reconstruct", video, tmp_path / "out")
+    assert result.exit_code == 2
+    assert _last_line(result) == (
+        f"error: image folder {video} is a video: extract its frames into a folder first (e.g. "
+        f"ffmpeg -i {video} -vf fps=2 frames/%05d.jpg), then reconstruct that folder with "
+        "--pairs sequential"
+    )
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize(
     "model, params, message",
     [
