@@ -343,7 +343,16 @@ def read_image_list(path: str, available: list[str]) -> list[str]:
             if line.strip()
         ]
     except (OSError, UnicodeDecodeError) as exc:
-        raise GroupmatchError(f"cannot read image list {path}: {exc}") from None
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise GroupmatchError(
+            f"cannot read image list {path}: {why}: pass a UTF-8 text file of image names, one "
+            "a line, relative to the image folder"
+        ) from None
+    if not wanted:
+        raise GroupmatchError(
+            f"image list {path} names no image: write one image name a line (relative to the "
+            "image folder), or leave out --image-list to use every image"
+        )
     missing = sorted(set(wanted) - set(available))
     if missing:
         raise GroupmatchError(

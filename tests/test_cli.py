@@ -46,6 +46,30 @@ def test_a_file_as_the_image_folder(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("content", [None, b"\n \n", b"\xff\xfe not text"])
+def test_a_bad_image_list_is_one_line_before_any_stage(tmp_path, content):
+    images = tmp_path / "images"
+    images.mkdir()
+    (images / "a.png").write_bytes(b"never read")
+    listing = tmp_path / "list.txt"
+    if content is not None:
+        listing.write_bytes(content)
+    result = run("reconstruct", images, tmp_path / "out", "--image-list", listing)
+    assert result.exit_code == 2
+    fix = "pass a UTF-8 text file of image names, one a line, relative to the image folder"
+    expected = {
+        None: f"error: cannot read image list {listing}: No such file or directory: {fix}",
+        b"\n \n": f"error: image list {listing} names no image: write one image name a line "
+        "(relative to the image folder), or leave out --image-list to use every image",
+    }
+    if content in expected:
+        assert _last_line(result) == expected[content]
+    else:
+        assert _last_line(result).startswith(f"error: cannot read image list {listing}: ")
+        assert _last_line(result).endswith(fix)
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_video_as_the_image_folder_says_how_to_get_frames(tmp_path):
     video = tmp_path / "walk.MP4"
     video.write_bytes(b"not read")
