@@ -502,9 +502,10 @@ def _locked_reconstruct(image_dir, out_dir, config, names, known_camera, overwri
             done = json.loads(summary_path.read_text())
             done.pop("changes", None)  # that run's news, not this one's
             if not done.get("num_models"):  # that run failed, and would again
-                raise no_model_error(
+                why = no_model_reason(
                     image_dir, done["total"], done["pairs"], out_dir / "database.db"
                 )
+                raise GroupmatchError(f"{why} (see OUT/report.html)", exit_code=1)
             return done
         from .executor import make_executor
 
@@ -692,6 +693,9 @@ def _run_stages(
             num_threads=config.mapping.num_threads,
         )
 
+    failure = (
+        None if models else no_model_reason(image_dir, len(names), len(matched), database_path)
+    )
     summary = model_stats(models[0] if models else None, len(names))
     summary.update(
         num_models=len(models),
@@ -703,12 +707,14 @@ def _run_stages(
         cpu_timings=cpu_timings,
         peak_memory_mb=memory,
     )
+    if failure:
+        summary["error"] = failure  # the report shows it
     _write_summary(out_dir, summary)
     from .report import write_report
 
     write_report(out_dir, image_dir)
-    if not models:
-        raise no_model_error(image_dir, len(names), len(matched), database_path)
+    if failure:
+        raise GroupmatchError(f"{failure} (see OUT/report.html)", exit_code=1)
     if len(models) > 1:
         logger.warning(
             "the images form %d separate models (%s images): written to %s/sparse/0..%d",
@@ -720,9 +726,7 @@ def _run_stages(
     return summary
 
 
-def no_model_error(
-    image_dir: Path, num_images: int, num_pairs: int, database_path: Path
-) -> GroupmatchError:
+def no_model_reason(image_dir: Path, num_images: int, num_pairs: int, database_path: Path) -> str:
     """Why the mapper built no model, by the verified pairs of the database (15 inliers or
     more, the mapper's minimum): too few to connect the photos, or enough but none with the
     baseline to start a model."""
@@ -739,7 +743,7 @@ def no_model_error(
             "start a model: photos taken from one spot (a panorama) or copies of one photo, or "
             "a wrong --camera-params"
         )
-    return GroupmatchError(f"{head}{why} (see OUT/report.html)", exit_code=1)
+    return head + why
 
 
 def extract_into(

@@ -230,6 +230,11 @@ def write_report(
     body = [
         f"<h1>groupmatch report: {html.escape(out_dir.resolve().name)}</h1>",
         f'<table class="summary">{rows}</table>',
+        *(
+            [f'<p class="note">error: {html.escape(summary["error"])}</p>']
+            if "error" in summary
+            else []
+        ),
         *(f'<p class="note">{html.escape(n)}</p>' for n in notes),
         *(
             [f'<p class="note">skipped images: {html.escape(", ".join(map(str, skipped)))}</p>']

@@ -306,4 +306,7 @@ def test_no_model_says_why_and_a_rerun_fails_again(tmp_path, kind):
         assert result.exit_code == 1, result.output
         assert result.output.strip().splitlines()[-1] == f"{head}{expected} (see OUT/report.html)"
         assert result.exception is None or isinstance(result.exception, SystemExit)
-    assert json.loads((out / "summary.json").read_text())["num_models"] == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["num_models"] == 0
+    assert summary["error"] == f"{head[len('error: ') :]}{expected}"
+    assert f"error: {summary['error']}" in (out / "report.html").read_text()
