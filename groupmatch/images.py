@@ -7,6 +7,7 @@ cannot be read are skipped with a warning that lists them; the run goes on.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 from pathlib import Path
 
@@ -17,7 +18,14 @@ from .errors import GroupmatchError
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mts", ".mpg", ".mpeg")
+# photo formats OpenCV cannot decode: said, not skipped in silence
+UNREADABLE_PHOTO_EXTENSIONS = (
+    *(".heic", ".heif"),  # phones
+    *(".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2"),  # camera RAW
+)
 MIN_SIDE = 64  # smaller images hold too few features to match
+
+logger = logging.getLogger("groupmatch")
 
 
 def list_images(image_dir: Path | str) -> list[str]:
@@ -37,7 +45,7 @@ def list_images(image_dir: Path | str) -> list[str]:
         )
     if not image_dir.is_dir():
         raise GroupmatchError(f"image folder {image_dir} does not exist: pass a folder of photos")
-    names = []
+    names, unreadable = [], []
     seen = set()  # real folders walked, so that a link to a folder above is not a loop
     for root, dirs, files in os.walk(image_dir, followlinks=True):
         real = os.path.realpath(root)
@@ -47,14 +55,26 @@ def list_images(image_dir: Path | str) -> list[str]:
         seen.add(real)
         dirs[:] = [d for d in dirs if not d.startswith(".")]
         rel = Path(root).relative_to(image_dir)
-        names += [
-            (rel / f).as_posix()
-            for f in files
-            if Path(f).suffix.lower() in IMAGE_EXTENSIONS
-            and not f.startswith(".")
-            and (Path(root) / f).is_file()
-        ]
+        for f in files:
+            if f.startswith(".") or not (Path(root) / f).is_file():
+                continue
+            suffix = Path(f).suffix.lower()
+            if suffix in IMAGE_EXTENSIONS:
+                names.append((rel / f).as_posix())
+            elif suffix in UNREADABLE_PHOTO_EXTENSIONS:
+                unreadable.append((rel / f).as_posix())
     names.sort()
+    if unreadable:
+        unreadable.sort()
+        kinds = ", ".join(sorted({Path(n).suffix.lower() for n in unreadable}))
+        what = (
+            f"{len(unreadable)} photo(s) in a format OpenCV cannot read ({kinds}: HEIC or camera "
+            f"RAW), e.g. {unreadable[0]}"
+        )
+        fix = "convert them to JPEG first (e.g. magick mogrify -format jpg *.heic)"
+        if not names:
+            raise GroupmatchError(f"no readable images in {image_dir}: it holds {what}: {fix}")
+        logger.warning("left out %s: %s to include them", what, fix)
     if not names:
         raise GroupmatchError(
             f"no images found in {image_dir}: expected files ending in "

@@ -106,6 +106,27 @@ def test_listing_follows_folder_links_once_and_skips_hidden(tmp_path):
     assert list_images(images) == ["a.png", "linked/b.png"]
 
 
+def test_heic_and_raw_photos_are_said_not_skipped_in_silence(tmp_path, caplog):
+    images = tmp_path / "images"
+    (images / "day2").mkdir(parents=True)
+    (images / "IMG_0001.HEIC").write_bytes(b"not read")
+    (images / "day2" / "DSC_0002.NEF").write_bytes(b"not read")
+    fix = "convert them to JPEG first (e.g. magick mogrify -format jpg *.heic)"
+    with pytest.raises(GroupmatchError) as err:
+        list_images(images)
+    assert str(err.value) == (
+        f"no readable images in {images}: it holds 2 photo(s) in a format OpenCV cannot read "
+        f"(.heic, .nef: HEIC or camera RAW), e.g. IMG_0001.HEIC: {fix}"
+    )
+    cv2.imwrite(str(images / "a.png"), _texture(seed=1))
+    with caplog.at_level(logging.WARNING, logger="groupmatch"):
+        assert list_images(images) == ["a.png"]
+    assert caplog.messages == [
+        "left out 2 photo(s) in a format OpenCV cannot read (.heic, .nef: HEIC or camera RAW), "
+        f"e.g. IMG_0001.HEIC: {fix} to include them"
+    ]
+
+
 def test_messy_folder_is_extracted_with_warnings(tmp_path, caplog):
     images = tmp_path / "images"
     (images / "nested" / "deeper").mkdir(parents=True)
