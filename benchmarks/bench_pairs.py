@@ -90,7 +90,8 @@ def verified_by_exhaustive_matching(
     config = load_config(None, {"features": settings, **every_pair})
     if not (out / "config.yaml").is_file():
         start_from_features(out, features, config)
-    reconstruct(scene / "images", out, config, progress=False)
+    if not (out / "database.db").is_file():  # written whole after verification: no mapping needed
+        reconstruct(scene / "images", out, config, progress=False)
     index = {name: i for i, name in enumerate(names)}
     verified = verified_pairs(out / "database.db", 15)
     return {tuple(sorted((index[a], index[b]))): n for (a, b), n in verified.items()}
