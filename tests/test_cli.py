@@ -35,13 +35,22 @@ def test_missing_image_folder(tmp_path):
     assert "does not exist" in _last_line(result)
 
 
-def test_a_file_as_the_image_folder(tmp_path):
-    photo = tmp_path / "photo.jpg"
-    photo.write_bytes(b"not read")
-    result = run("reconstruct", photo, tmp_path / "out")
+@pytest.mark.parametrize("name", ["photo.jpg", "walk.MP4"])
+def test_a_file_as_the_image_folder(tmp_path, name):
+    """A video gets the way to its frames."""
+    given = tmp_path / name
+    given.write_bytes(b"not read")
+    result = run("reconstruct", given, tmp_path / "out")
     assert result.exit_code == 2
-    assert _last_line(result) == (
-        f"error: image folder {photo} is a file: pass the folder that holds the photos"
+    assert (
+        _last_line(result)
+        == {
+            "photo.jpg": f"error: image folder {given} is a file: pass the folder that holds the "
+            "photos",
+            "walk.MP4": f"error: image folder {given} is a video: extract its frames into a folder "
+            f"first (e.g. ffmpeg -i {given} -vf fps=2 frames/%05d.jpg), then reconstruct that "
+            "folder with --pairs sequential",
+        }[name]
     )
     assert not (tmp_path / "out").exists()
 
@@ -67,19 +76,6 @@ def test_a_bad_image_list_is_one_line_before_any_stage(tmp_path, content):
     else:
         assert _last_line(result).startswith(f"error: cannot read image list {listing}: ")
         assert _last_line(result).endswith(fix)
-    assert not (tmp_path / "out").exists()
-
-
-def test_a_video_as_the_image_folder_says_how_to_get_frames(tmp_path):
-    video = tmp_path / "walk.MP4"
-    video.write_bytes(b"not read")
-    result = run("reconstruct", video, tmp_path / "out")
-    assert result.exit_code == 2
-    assert _last_line(result) == (
-        f"error: image folder {video} is a video: extract its frames into a folder first (e.g. "
-        f"ffmpeg -i {video} -vf fps=2 frames/%05d.jpg), then reconstruct that folder with "
-        "--pairs sequential"
-    )
     assert not (tmp_path / "out").exists()
 
 
