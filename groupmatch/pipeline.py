@@ -502,7 +502,7 @@ def _locked_reconstruct(image_dir, out_dir, config, names, known_camera, overwri
             done = json.loads(summary_path.read_text())
             done.pop("changes", None)  # that run's news, not this one's
             if not done.get("num_models"):  # that run failed, and would again
-                why = no_model_reason(
+                why = done.get("error") or no_model_reason(  # summaries before "error"
                     image_dir, done["total"], done["pairs"], out_dir / "database.db"
                 )
                 raise GroupmatchError(f"{why} (see OUT/report.html)", exit_code=1)
