@@ -35,9 +35,11 @@ finish() {  # finish STEP RC: the table goes in place only when the step worked
   if [ "$2" = 0 ]; then mv "$E/$1.tmp" "$E/$1.md"; fi
   echo "$1 rc=$2 $(date)"
 }
-if step base; then  # the shipped default's runs the later steps compare with (a new out/ lacks them)
+# the shipped default's runs the later steps compare with (a new out/ lacks them); LightGlue's
+# runs come from the sfm and strecha steps, which redo them beside the candidate
+if step base; then
   $B/bench_reconstruct.py --scenes milk-wide kangaroo-wide fountain-P11 Herz-Jesus-P8 \
-    --methods disk+lightglue disk+comatcher --reuse-features --weights "$SHIPPED" --correlation \
+    --methods disk+comatcher --reuse-features --weights "$SHIPPED" --correlation \
     --suffix real-d95 --work out/bench --json "$E/base.json" > "$E/base.tmp" 2> "$E/base.err"
   finish base $?
 fi
