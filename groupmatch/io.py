@@ -96,10 +96,13 @@ LOCK = ".lock"
 
 
 @contextlib.contextmanager
-def output_lock(out_dir: Path | str) -> Iterator[Path]:
+def output_lock(
+    out_dir: Path | str, hint: str = "wait for it to end, or choose another output folder"
+) -> Iterator[Path]:
     """Hold ``OUT/.lock`` for a run: a second run on the same OUT gets a GroupmatchError
-    naming the holder's pid and touches nothing. The lock is the kernel's (``fcntl.flock``), so
-    a run killed with SIGKILL leaves a file that blocks no one."""
+    naming the holder's pid and ``hint``, and touches nothing. The lock is the kernel's
+    (``fcntl.flock``), so a run killed with SIGKILL leaves a file that blocks no one. Not
+    reentrant: a process that holds OUT's lock is refused it a second time."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / LOCK
@@ -110,8 +113,7 @@ def output_lock(out_dir: Path | str) -> Iterator[Path]:
         holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
         os.close(fd)
         raise GroupmatchError(
-            f"{out_dir} is in use by another groupmatch run (pid {holder}): wait for it to end, "
-            "or choose another output folder"
+            f"{out_dir} is in use by another groupmatch run (pid {holder}): {hint}"
         ) from None
     try:
         os.ftruncate(fd, 0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -415,6 +416,37 @@ def test_a_misspelt_training_setting_is_named(tmp_path):
     assert result.output.strip().splitlines()[-1] == (
         f"error: {path}: unknown setting train.out_dirr (did you mean out_dir?)"
     )
+
+
+def test_a_second_training_on_the_same_run_or_caches_is_refused(tmp_path):
+    """A session that starts the same training while the last one's still runs: refused before
+    it writes, as two runs would write one checkpoint and one cache through the same names."""
+    from click.testing import CliRunner
+
+    from groupmatch.io import LOCK, output_lock
+    from groupmatch_cli.main import main
+
+    path = _tiny_config(tmp_path, "run")
+    run, data = tmp_path / "run", tmp_path / "data"
+    for held, hint in [
+        (run, "wait for it to end, or set another train.out_dir"),
+        (data, "wait for it to end (it builds the label caches this run reads)"),
+    ]:
+        with output_lock(held):
+            result = CliRunner().invoke(main, ["train", "--config", path, "--quiet"])
+        assert result.exit_code == 2, result.output
+        assert result.output.strip().splitlines() == [
+            f"error: {held} is in use by another groupmatch run (pid {os.getpid()}): {hint}"
+        ]
+        assert not (run / CHECKPOINT).exists()
+        assert sorted(p.name for p in data.glob("*")) in ([], [LOCK])  # no cache begun
+    # a run whose out_dir is its cache folder locks the folder once
+    conf = yaml.safe_load(Path(path).read_text())
+    conf["train"]["out_dir"] = conf["data"]["root"]
+    conf["optim"]["steps"] = 1
+    Path(path).write_text(yaml.safe_dump(conf))
+    train(path, progress=False)
+    assert torch.load(data / CHECKPOINT, weights_only=True)["step"] == 1
 
 
 def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():

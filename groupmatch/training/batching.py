@@ -127,6 +127,18 @@ def data_stats(scenes: list[dict]) -> dict:
     }
 
 
+def cache_dirs(dconf: dict) -> list[Path]:
+    """The folders whose label caches :func:`load_splits` may write: ``data.root`` (synthetic
+    and homography groups) and ``data.real.cache`` when ``data.mix`` uses them."""
+    mix = dconf.get("mix") or {"synthetic": 1.0}
+    dirs = []
+    if mix.get("synthetic", 0) > 0 or mix.get("homography", 0) > 0:
+        dirs.append(Path(dconf["root"]))
+    if mix.get("real", 0) > 0:
+        dirs.append(Path(real.real_conf(dconf)["cache"]))
+    return dirs
+
+
 def load_splits(dconf: dict, split: str, progress: bool) -> dict[str, list[dict]]:
     """The scenes of ``split`` by kind (``synthetic``, ``homography``, ``real``); a kind whose
     share in ``data.mix`` is 0 is not built."""

@@ -22,10 +22,12 @@ uninterrupted run (on CPU).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +35,10 @@ import torch
 from tqdm import tqdm
 
 from ..errors import GroupmatchError
+from ..io import output_lock
 from ..models.comatcher import MULTIVIEW_PREFIXES
 from ..models.weights import select_device
-from .batching import group_batch, load_splits
+from .batching import cache_dirs, group_batch, load_splits
 from .config import default_config, load_config
 from .curves import late_trend, plot_log, read_log, trend_message
 from .losses import comatcher_loss
@@ -181,14 +184,30 @@ def train(
     """
     conf = load_config(config_path, overrides)
     tconf = conf["train"]
-    Path(tconf["out_dir"]).mkdir(parents=True, exist_ok=True)
     threads = torch.get_num_threads()
-    if tconf["num_threads"]:
-        torch.set_num_threads(int(tconf["num_threads"]))
-    try:
-        return _train(conf, resume, stop_after, progress)
-    finally:
-        torch.set_num_threads(threads)
+    # a second run on the same out_dir (a session's restart while the last session's run goes
+    # on) would write the same checkpoint through the same temporary names: refused at once
+    with output_lock(tconf["out_dir"], "wait for it to end, or set another train.out_dir"):
+        if tconf["num_threads"]:
+            torch.set_num_threads(int(tconf["num_threads"]))
+        try:
+            return _train(conf, resume, stop_after, progress)
+        finally:
+            torch.set_num_threads(threads)
+
+
+@contextlib.contextmanager
+def cache_locks(conf: dict) -> Iterator[None]:
+    """Hold the lock of each label cache folder while the caches are built (or found built):
+    two runs sharing caches may train side by side, but only one builds them."""
+    held = {Path(conf["train"]["out_dir"]).resolve()}  # the run's own lock is not reentrant
+    with contextlib.ExitStack() as stack:
+        for folder in cache_dirs(conf["data"]):
+            if folder.resolve() not in held:
+                held.add(folder.resolve())
+                hint = "wait for it to end (it builds the label caches this run reads)"
+                stack.enter_context(output_lock(folder, hint))
+        yield
 
 
 def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> Path:
@@ -197,8 +216,9 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     ckpt_path, log_path = out_dir / CHECKPOINT, out_dir / tconf["log"]
     check_init(mconf)
 
-    train_scenes = load_splits(conf["data"], "train", progress)
-    val_scenes = load_splits(conf["data"], "val", progress) if tconf["val_every"] else {}
+    with cache_locks(conf):
+        train_scenes = load_splits(conf["data"], "train", progress)
+        val_scenes = load_splits(conf["data"], "val", progress) if tconf["val_every"] else {}
     items = {k: [(s, g) for s in scenes for g in s["groups"]] for k, scenes in train_scenes.items()}
     items = {k: v for k, v in items.items() if v}
     if not items:
