@@ -178,7 +178,7 @@ def make_pictures(
         except GroupmatchError as exc:
             notes.append(f"{file_name} left out: {exc}")
             continue
-        viz.write_png(pic_dir / file_name, fig)
+        viz.write_picture(pic_dir / file_name, fig)
         items.append((section, file_name, caption))
     return items, notes
 

@@ -1,7 +1,7 @@
 """Pictures of a run, drawn with OpenCV: the matches of a pair, the groups and the co-visibility
 graph, and the track lengths of an image's keypoints.
 
-Every figure is an RGB uint8 (H, W, 3) array; :func:`write_png` saves one. Keypoints are in
+Every figure is an RGB uint8 (H, W, 3) array; :func:`write_picture` saves one. Keypoints are in
 COLMAP's convention (centre of the top-left pixel at (0.5, 0.5)), drawn at subpixel precision.
 """
 
@@ -81,12 +81,36 @@ def title_bar(width: int, lines: Sequence[str]) -> np.ndarray:
     return out
 
 
-def write_png(path: Path | str, image: np.ndarray) -> Path:
-    """Save an RGB figure as PNG (atomically)."""
+# the picture formats -o may name, by suffix, with OpenCV's encoder settings for each
+PICTURE_FORMATS = {
+    ".png": [cv2.IMWRITE_PNG_COMPRESSION, 9],
+    ".jpg": [cv2.IMWRITE_JPEG_QUALITY, 95],
+    ".jpeg": [cv2.IMWRITE_JPEG_QUALITY, 95],
+    ".webp": [cv2.IMWRITE_WEBP_QUALITY, 95],
+    ".tif": [],
+    ".tiff": [],
+    ".bmp": [],
+}
+
+
+def check_picture_path(path: Path | str, what: str = "-o") -> Path:
+    """Refuse a picture path whose suffix names no format :func:`write_picture` writes (a PNG
+    named ``g.pdf`` opens nowhere)."""
     path = Path(path)
-    ok, data = cv2.imencode(
-        ".png", np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 9]
-    )
+    if path.suffix.lower() not in PICTURE_FORMATS:
+        given = f"a {path.suffix} picture" if path.suffix else "a picture without a suffix"
+        raise GroupmatchError(
+            f"{what} {path}: cannot write {given}: end the name in .png or .jpg "
+            "(also .webp, .tif, .bmp)"
+        )
+    return path
+
+
+def write_picture(path: Path | str, image: np.ndarray) -> Path:
+    """Save an RGB figure (atomically) in the format its suffix names (PNG, JPEG, ...)."""
+    path = check_picture_path(path, "picture")
+    suffix = path.suffix.lower()
+    ok, data = cv2.imencode(suffix, np.ascontiguousarray(image[..., ::-1]), PICTURE_FORMATS[suffix])
     if not ok:
         raise GroupmatchError(f"cannot encode the picture for {path}")
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -45,30 +45,35 @@ def export(out, fmt, output, model, image_dir, overwrite):
     click.echo(f"{fmt} written to {path}")
 
 
+PICTURE_HELP = "Picture to write: .png, .jpg, .webp, .tif or .bmp."
+
+
 @click.group()
 def viz():
     """Pictures of a run: matches of a pair, groups, track lengths."""
 
 
 def _check_output(output: Path) -> None:
-    """Refuse an ``-o`` that cannot take the picture before drawing it (``write_png`` makes
-    missing folders)."""
+    """Refuse an ``-o`` that cannot take the picture before drawing it: no picture format, or
+    a path that cannot take a file (``write_picture`` makes missing folders)."""
     from groupmatch.io import check_output_file
+    from groupmatch.viz import check_picture_path
 
     check_output_file(output, "-o", make_parents=True)
+    check_picture_path(output)
 
 
 def _save(image, output: Path) -> None:
-    from groupmatch.viz import write_png
+    from groupmatch.viz import write_picture
 
-    click.echo(f"written {write_png(output, image)}")
+    click.echo(f"written {write_picture(output, image)}")
 
 
 @viz.command("matches")
 @click.argument("out", type=PATH)
 @click.argument("name0")
 @click.argument("name1")
-@click.option("-o", "--output", type=PATH, default=Path("matches.png"), help="PNG to write.")
+@click.option("-o", "--output", type=PATH, default=Path("matches.png"), help=PICTURE_HELP)
 @click.option("--images", "image_dir", type=PATH, help=IMAGES_HELP)
 @click.option("--seed", type=int, default=0, help="F-RANSAC seed (no DB).")
 @click.option(
@@ -93,7 +98,7 @@ def viz_matches(out, name0, name1, output, image_dir, seed, max_width, color):
 
 @viz.command("groups")
 @click.argument("out", type=PATH)
-@click.option("-o", "--output", type=PATH, default=Path("groups.png"), help="PNG to write.")
+@click.option("-o", "--output", type=PATH, default=Path("groups.png"), help=PICTURE_HELP)
 @click.option(
     "--size",
     type=click.IntRange(min=100),
@@ -117,7 +122,7 @@ def viz_groups(out, output, size):
 @viz.command("tracks")
 @click.argument("out", type=PATH)
 @click.argument("name")
-@click.option("-o", "--output", type=PATH, default=Path("tracks.png"), help="PNG to write.")
+@click.option("-o", "--output", type=PATH, default=Path("tracks.png"), help=PICTURE_HELP)
 @click.option("--images", "image_dir", type=PATH, help=IMAGES_HELP)
 @click.option(
     "--source",

@@ -248,6 +248,19 @@ def test_viz_output_folder_is_refused_before_drawing(tmp_path, command):
     assert _no_temporaries(tmp_path) and not (tmp_path / "folder.tmp").exists()
 
 
+@pytest.mark.parametrize("command", [["matches", "a.png", "b.png"], ["groups"], ["tracks", "a"]])
+@pytest.mark.parametrize("name, given", [("g.pdf", "a .pdf picture"), ("g", "a picture without")])
+def test_viz_output_without_a_picture_format_is_refused_before_drawing(
+    tmp_path, command, name, given
+):
+    """A PNG named g.pdf (what viz once wrote, whatever the suffix) opens nowhere."""
+    result = run("viz", command[0], tmp_path / "out", *command[1:], "-o", tmp_path / name)
+    assert result.exit_code == 2
+    assert _last_line(result).startswith(f"error: -o {tmp_path / name}: cannot write {given}")
+    assert _last_line(result).endswith("end the name in .png or .jpg (also .webp, .tif, .bmp)")
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize(
     "content, kind",
     [

@@ -249,6 +249,9 @@ def test_cli(run, tmp_path):
     res = runner.invoke(viz_cmd, ["groups", str(out), "-o", str(tmp_path / "g.png")])
     assert res.exit_code == 0, res.output
     assert cv2.imread(str(tmp_path / "g.png")) is not None
+    res = runner.invoke(viz_cmd, ["groups", str(out), "-o", str(tmp_path / "g.JPG")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "g.JPG").read_bytes()[:3] == b"\xff\xd8\xff"  # a JPEG, as named
     res = runner.invoke(
         viz_cmd,
         [
@@ -323,3 +326,24 @@ def test_pair_not_matched(run, tmp_path):
         pass
     with pytest.raises(GroupmatchError, match="pair 000.png 001.png is not in .*pairs.txt"):
         viz.matches_figure(matches_path, "000.png", "001.png", images)
+
+
+@pytest.mark.parametrize(
+    "suffix, magic",
+    [(".png", b"\x89PNG"), (".jpg", b"\xff\xd8\xff"), (".jpeg", b"\xff\xd8\xff"),
+     (".webp", b"RIFF"), (".tif", b"II*\x00"), (".bmp", b"BM")],
+)  # fmt: skip
+def test_a_picture_is_written_in_the_format_its_name_gives(tmp_path, suffix, magic):
+    image = np.zeros((20, 30, 3), np.uint8)
+    image[:, :10] = (255, 0, 0)  # RGB: red on the left
+    path = viz.write_picture(tmp_path / f"p{suffix}", image)
+    assert path.read_bytes()[: len(magic)] == magic
+    back = cv2.imread(str(path))[..., ::-1]
+    assert back.shape == image.shape
+    error = np.abs(back.astype(int) - image)
+    lossless = suffix in (".png", ".tif", ".bmp")
+    assert error.max() == 0 if lossless else error.mean() < 3  # JPEG, WebP: the colour edge
+    assert error[10, 2].max() <= 3  # red stays red (the channels not swapped)
+    with pytest.raises(GroupmatchError, match=r"cannot write a \.pdf picture"):
+        viz.write_picture(tmp_path / "p.pdf", image)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]

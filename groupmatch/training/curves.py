@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..viz import draw_curves, write_png
+from ..viz import draw_curves, write_picture
 
 
 def read_log(path: Path | str) -> tuple[list[dict], list[dict]]:
@@ -91,7 +91,7 @@ def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
     if len(panels) % 2:
         panels.append(np.full_like(panels[0], 255))
     rows = [np.concatenate(panels[k : k + 2], 1) for k in range(0, len(panels), 2)]
-    return write_png(png_path, np.concatenate(rows, 0))
+    return write_picture(png_path, np.concatenate(rows, 0))
 
 
 __all__ = ["late_trend", "plot_log", "read_log", "trend_message"]
