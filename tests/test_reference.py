@@ -9,6 +9,7 @@ import pycolmap
 import pytest
 import torch
 
+from groupmatch.errors import GroupmatchError
 from groupmatch.features import extract
 from groupmatch.io import read_features
 from groupmatch.reference import (
@@ -299,6 +300,17 @@ def test_real_source_builds_groups_in_the_record_layout(labelled_scene, tmp_path
     assert metrics["precision"] == 100.0 and metrics["auc@5"] > 50
     with pytest.raises(Exception, match="val_scenes is empty"):
         build_split(conf, "val", progress=False)
+    # a misspelt scene of either split is named before any scene is built (the train split's
+    # first scene too), and so is a datasets folder that is not there
+    typo = {**conf, "real": {**conf["real"], "train_scenes": ["s", "t"], "val_scenes": ["u"]}}
+    with pytest.raises(GroupmatchError) as err:
+        build_split(typo, "val", progress=False)
+    assert str(err.value) == (
+        f"data.real.train_scenes: {datasets} has no scene t (a folder with images/; it has s)"
+    )
+    typo["real"]["datasets"] = str(tmp_path / "nothing")
+    with pytest.raises(GroupmatchError, match="data.real.datasets: .*nothing is not a folder"):
+        build_split(typo, "train", progress=False)
 
     # other label settings label the scene again: the occlusion rule and look-alike groups
     # (here the least co-visible pairs, as the synthetic ring has no look-alikes; the

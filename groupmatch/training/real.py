@@ -535,6 +535,24 @@ def scene_seed(rconf: dict, scene: str) -> int:
     return int(rconf["seed"]) + zlib.crc32(scene.encode()) % 100000
 
 
+def check_scenes(rconf: dict) -> None:
+    """Refuse, before any scene is built, a split naming a scene that ``data.real.datasets``
+    lacks: a misspelt last scene would otherwise be found hours into the caches."""
+    root = Path(rconf["datasets"])
+    if not root.is_dir():
+        raise GroupmatchError(
+            f"data.real.datasets: {root} is not a folder: give the folder of the real photo sets"
+        )
+    there = sorted(p.name for p in root.iterdir() if (p / "images").is_dir())
+    for split in ("train", "val"):
+        missing = [s for s in rconf[f"{split}_scenes"] if s not in there]
+        if missing:
+            raise GroupmatchError(
+                f"data.real.{split}_scenes: {root} has no scene {', '.join(missing)} (a folder "
+                f"with images/; it has {', '.join(there) or 'none'})"
+            )
+
+
 def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
     """Build (or reuse) the label caches of the real scenes of ``split`` (``data.real.
     {split}_scenes``); returns their paths."""
@@ -545,6 +563,7 @@ def build_split(conf: dict, split: str, progress: bool = True) -> list[Path]:
     overlap = set(rconf["train_scenes"]) & set(rconf["val_scenes"])
     if overlap:
         raise GroupmatchError(f"data.real: scenes in both splits: {', '.join(sorted(overlap))}")
+    check_scenes(rconf)
     out = []
     for k, scene in enumerate(scenes):
         out.append(build_scene(scene, conf, scene_seed(rconf, scene), progress))
