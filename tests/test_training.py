@@ -449,6 +449,21 @@ def test_a_second_training_on_the_same_run_or_caches_is_refused(tmp_path):
     assert torch.load(data / CHECKPOINT, weights_only=True)["step"] == 1
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_training_on_cuda_without_cuda_is_refused_before_the_caches(tmp_path):
+    from click.testing import CliRunner
+
+    from groupmatch_cli.main import main
+
+    path = _tiny_config(tmp_path, "run")
+    result = CliRunner().invoke(main, ["train", "--config", path, "--device", "cuda"])
+    assert result.exit_code == 2, result.output
+    assert result.output.strip().splitlines()[-1] == (
+        "error: CUDA is not available for --device cuda: use --device cpu"
+    )
+    assert not (tmp_path / "data").exists()  # no cache begun
+
+
 def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():
     """Views 0-2 see one side, 3-4 the other; the pipeline matches 0-3, 1-3 and 0-4 across (a
     symmetric object). Each look-alike pair gives a group: the look-alike with the views

@@ -215,6 +215,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     out_dir = Path(tconf["out_dir"])
     ckpt_path, log_path = out_dir / CHECKPOINT, out_dir / tconf["log"]
     check_init(mconf)
+    device = select_device(tconf.get("device") or "cpu")  # before hours of caches, not after
 
     with cache_locks(conf):
         train_scenes = load_splits(conf["data"], "train", progress)
@@ -228,7 +229,6 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     share = share / share.sum()
     negatives = bool(real_conf(conf["data"])["lookalike_negatives"])
 
-    device = select_device(tconf.get("device") or "cpu")
     torch.manual_seed(tconf["seed"])
     rng = np.random.default_rng(tconf["seed"])
     model = build_model(mconf)
