@@ -464,6 +464,39 @@ def test_training_on_cuda_without_cuda_is_refused_before_the_caches(tmp_path):
     assert not (tmp_path / "data").exists()  # no cache begun
 
 
+def test_a_run_resumes_only_under_the_settings_it_was_trained_with(tmp_path):
+    from click.testing import CliRunner
+
+    from groupmatch_cli.main import main
+
+    path = Path(_tiny_config(tmp_path, "run"))
+    train(path, progress=False, stop_after=1)
+    conf = yaml.safe_load(path.read_text())
+    conf["optim"]["lr"] = 5e-4
+    conf["data"]["overlap"] = [0.1, 1.0]
+    path.write_text(yaml.safe_dump(conf))
+    result = CliRunner().invoke(main, ["train", "--config", str(path), "--quiet"])
+    assert result.exit_code == 2, result.output
+    checkpoint = tmp_path / "run" / CHECKPOINT
+    assert result.output.strip().splitlines()[-1] == (
+        f"error: {checkpoint} was trained with other settings (data.overlap, optim.lr): pass "
+        "--restart to start over with these, or set another train.out_dir"
+    )
+    assert torch.load(checkpoint, weights_only=True)["step"] == 1  # untouched
+    # where it runs and how fast may change; --restart starts over under the new settings
+    conf["optim"]["lr"], conf["data"]["overlap"] = 1e-3, [0.05, 1.0]
+    conf["train"]["num_threads"], conf["train"]["checkpoint_every"] = 2, 1
+    path.write_text(yaml.safe_dump(conf))
+    train(path, progress=False, stop_after=2)
+    assert torch.load(checkpoint, weights_only=True)["step"] == 2
+    conf["optim"]["lr"] = 5e-4
+    path.write_text(yaml.safe_dump(conf))
+    result = CliRunner().invoke(main, ["train", "--config", str(path), "--restart", "--quiet"])
+    assert result.exit_code == 0, result.output
+    state = torch.load(checkpoint, weights_only=True)
+    assert state["step"] == 3 and state["config"]["optim"]["lr"] == 5e-4
+
+
 def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():
     """Views 0-2 see one side, 3-4 the other; the pipeline matches 0-3, 1-3 and 0-4 across (a
     symmetric object). Each look-alike pair gives a group: the look-alike with the views

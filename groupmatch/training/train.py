@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..config import diff_configs
 from ..errors import GroupmatchError
 from ..io import output_lock
 from ..models.comatcher import MULTIVIEW_PREFIXES
@@ -105,13 +106,54 @@ def load_checkpoint(path: Path, model, optimizer, rng) -> tuple[int, dict]:
     if set(state["model"]) != set(own):
         raise GroupmatchError(
             f"Checkpoint {path} holds other parameters than this configuration trains: "
-            "use another train.out_dir or resume=False."
+            "pass --restart to start over, or set another train.out_dir"
         )
     model.load_state_dict(state["model"], strict=False)
     optimizer.load_state_dict(state["optimizer"])
     rng.bit_generator.state = state["rng"]["numpy"]
     torch.set_rng_state(state["rng"]["torch"])
     return int(state["step"]), dict(state.get("best") or {})
+
+
+# settings a resumed run may change: where its files are and how fast it runs, not what it
+# learns
+RESUMABLE_CHANGES = (
+    "train.out_dir",  # a run moved with its folder
+    "data.root",
+    "data.textures",
+    "data.real.datasets",
+    "data.real.cache",
+    "train.device",
+    "train.num_threads",
+    "train.checkpoint_every",
+    "train.log_every",
+    "optim.batch_groups",  # a CPU run continued on a GPU (--batch-groups)
+)
+
+
+def check_resumable(path: Path, conf: dict) -> None:
+    """Refuse to resume the checkpoint ``path`` under other training settings than it was
+    trained with (the run would be neither's); settings that one of the two versions lacks
+    are not compared."""
+    stored = torch.load(path, weights_only=True).get("config") or {}
+
+    def has(config: dict, key: str) -> bool:
+        for part in key.split("."):
+            if not isinstance(config, dict) or part not in config:
+                return False
+            config = config[part]
+        return True
+
+    changed = [
+        k
+        for k in diff_configs(stored, conf)
+        if has(stored, k) and has(conf, k) and k not in RESUMABLE_CHANGES
+    ]
+    if changed:
+        raise GroupmatchError(
+            f"{path} was trained with other settings ({', '.join(changed)}): pass --restart to "
+            "start over with these, or set another train.out_dir"
+        )
 
 
 def export_weights(model, path: Path) -> Path:
@@ -216,6 +258,8 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     ckpt_path, log_path = out_dir / CHECKPOINT, out_dir / tconf["log"]
     check_init(mconf)
     device = select_device(tconf.get("device") or "cpu")  # before hours of caches, not after
+    if resume and ckpt_path.is_file():
+        check_resumable(ckpt_path, conf)
 
     with cache_locks(conf):
         train_scenes = load_splits(conf["data"], "train", progress)
