@@ -35,9 +35,9 @@ def list_images(image_dir: Path | str) -> list[str]:
     image_dir = Path(image_dir)
     if image_dir.is_file() and image_dir.suffix.lower() in VIDEO_EXTENSIONS:
         raise GroupmatchError(
-            f"image folder {image_dir} is a video: extract its frames into a folder first (e.g. "
-            f"ffmpeg -i {image_dir} -vf fps=2 frames/%05d.jpg), then reconstruct that folder "
-            "with --pairs sequential"
+            f"image folder {image_dir} is a video: extract its frames into a folder first "
+            f"(groupmatch frames {image_dir} FRAMES), then reconstruct that folder with --pairs "
+            "sequential"
         )
     if image_dir.is_file():
         raise GroupmatchError(

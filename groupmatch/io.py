@@ -142,6 +142,44 @@ def atomic_write(path: Path | str, data: bytes | str) -> Path:
     return path
 
 
+def own_files(out_dir: Path, manifest: str) -> set[str] | None:
+    """The files an earlier run of a tool wrote into ``out_dir``, as its ``manifest`` (a JSON
+    ``{"files": [...]}`` in the folder) lists them (None: no readable manifest)."""
+    try:
+        files = json.loads((out_dir / manifest).read_text(encoding="utf-8"))["files"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return set(files) if all(isinstance(f, str) for f in files) else None
+
+
+def claim_folder(out_dir: Path, files: list[str], manifest: str, tool: str, what: str) -> None:
+    """Make ``out_dir`` ready for ``files`` (relative names) of ``tool`` (``synth``,
+    ``frames``): refuse a file, or a folder holding anything an earlier run of the tool did not
+    write (its ``manifest`` lists what it wrote); remove only that earlier output's files this
+    run does not rewrite, then record ``files`` (before they are written, so a cut-short run
+    is still the tool's). ``what`` names the folder's use in the messages (``the scene``)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise GroupmatchError(f"{out_dir} is a file: choose a folder (new or empty) for {what}")
+    found = sorted(p.relative_to(out_dir).as_posix() for p in out_dir.rglob("*"))
+    own = own_files(out_dir, manifest) or set()
+    own_dirs = {parent.as_posix() for f in own for parent in Path(f).parents} - {"."}
+    ours = own | own_dirs | {manifest, f"{manifest}.tmp"}
+    foreign = [f for f in found if f not in ours]
+    if foreign:
+        names = [f for f in foreign if not (out_dir / f).is_dir()]
+        count = f"{len(names)} file(s)" if names else f"{len(foreign)} folder(s)"
+        raise GroupmatchError(
+            f"{out_dir} holds {count} that {tool} did not write, e.g. "
+            f"{out_dir / (names or foreign)[0]}: choose a new or empty folder (nothing was changed)"
+        )
+    inside = out_dir.resolve()  # an edited manifest reaches no file outside the folder
+    for name in sorted(own - set(files)):
+        if (out_dir / name).resolve().is_relative_to(inside):
+            (out_dir / name).unlink(missing_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(out_dir / manifest, json.dumps({"files": sorted(files)}, indent=1) + "\n")
+
+
 def _remove(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path)

@@ -366,6 +366,35 @@ def synth(out, num_images, seed, preset, textures, size, spacing):
 
 
 @main.command()
+@click.argument("video", type=click.Path(path_type=Path))
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option(
+    "--fps",
+    type=click.FloatRange(min=0, min_open=True),
+    default=2.0,
+    show_default=True,
+    help="Frames a second to keep: the sharpest of each 1/FPS seconds.",
+)
+@click.option(
+    "--max-frames",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Stop after this many frames [default: the whole video].",
+)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@friendly_errors
+def frames(video, out, fps, max_frames, quiet):
+    """Extract the frames of VIDEO into the folder OUT, to reconstruct with --pairs sequential."""
+    from groupmatch.video import extract_frames
+
+    paths = extract_frames(video, out, fps=fps, max_frames=max_frames, progress=not quiet)
+    click.echo(
+        f"{plural(len(paths), 'frame')} of {video} in {out}: reconstruct them with "
+        f"groupmatch reconstruct {out} OUT --pairs sequential"
+    )
+
+
+@main.command()
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option(
     "--min-overlap",

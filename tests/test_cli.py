@@ -48,8 +48,8 @@ def test_a_file_as_the_image_folder(tmp_path, name):
             "photo.jpg": f"error: image folder {given} is a file: pass the folder that holds the "
             "photos",
             "walk.MP4": f"error: image folder {given} is a video: extract its frames into a folder "
-            f"first (e.g. ffmpeg -i {given} -vf fps=2 frames/%05d.jpg), then reconstruct that "
-            "folder with --pairs sequential",
+            f"first (groupmatch frames {given} FRAMES), then reconstruct that folder with "
+            "--pairs sequential",
         }[name]
     )
     assert not (tmp_path / "out").exists()

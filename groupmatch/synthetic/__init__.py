@@ -21,14 +21,13 @@ byte-identical files.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..errors import GroupmatchError
-from ..io import atomic_write
+from ..io import claim_folder
 from .geometry import (
     covisibility_from_counts,
     load_ground_truth,
@@ -71,39 +70,6 @@ GT_FILES = (
 )
 
 
-def _own_files(out_dir: Path) -> set[str] | None:
-    """The files an earlier ``synthesize`` wrote into ``out_dir`` (None: no readable manifest)."""
-    try:
-        files = json.loads((out_dir / MANIFEST).read_text(encoding="utf-8"))["files"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    return set(files) if all(isinstance(f, str) for f in files) else None
-
-
-def _claim_folder(out_dir: Path, files: list[str]) -> None:
-    """Make ``out_dir`` ready for ``files``: refuse a file, or a folder holding anything an
-    earlier ``synthesize`` did not write; remove only that earlier output's files this run does
-    not rewrite, then record ``files`` (before writing them, so a cut-short run is still ours)."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise GroupmatchError(f"{out_dir} is a file: choose a folder (new or empty) for the scene")
-    found = sorted(p.relative_to(out_dir).as_posix() for p in out_dir.rglob("*"))
-    own = _own_files(out_dir) or set()
-    own_dirs = {parent.as_posix() for f in own for parent in Path(f).parents} - {"."}
-    ours = own | own_dirs | {MANIFEST, f"{MANIFEST}.tmp"}
-    foreign = [f for f in found if f not in ours]
-    if foreign:
-        files = [f for f in foreign if not (out_dir / f).is_dir()]
-        what = f"{len(files)} file(s)" if files else f"{len(foreign)} folder(s)"
-        raise GroupmatchError(
-            f"{out_dir} holds {what} that synth did not write, e.g. "
-            f"{out_dir / (files or foreign)[0]}: choose a new or empty folder (nothing was changed)"
-        )
-    for name in sorted(own - set(files)):
-        (out_dir / name).unlink(missing_ok=True)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(out_dir / MANIFEST, json.dumps({"files": sorted(files)}, indent=1) + "\n")
-
-
 def synthesize(
     out_dir: Path,
     num_images: int = 20,
@@ -134,10 +100,8 @@ def synthesize(
     names = [f"{k:0{digits}d}.png" for k in range(num_images)]
     K = intrinsics(width, height)
     depth_names = [Path(n).stem + ".npy" for n in names]
-    _claim_folder(
-        out_dir,
-        [*GT_FILES, *(f"images/{n}" for n in names), *(f"depth/{n}" for n in depth_names)],
-    )
+    files = [*GT_FILES, *(f"images/{n}" for n in names), *(f"depth/{n}" for n in depth_names)]
+    claim_folder(out_dir, files, MANIFEST, "synth", "the scene")
     write_colmap_text(out_dir / "gt", K, width, height, poses, names)
     # Render from the poses as read back from the text files, so images and gt agree exactly.
     gt = load_ground_truth(out_dir)
