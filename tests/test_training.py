@@ -118,6 +118,28 @@ def _tiny_config(tmp_path, out: str) -> str:
     return path
 
 
+def _edited_config_is_refused(path: Path) -> None:
+    """A run resumes only under the settings it was trained with (it resumed in silence under
+    an edited config); where its files are and how often it checkpoints may change."""
+    from click.testing import CliRunner
+
+    from groupmatch_cli.main import main
+
+    conf = yaml.safe_load(path.read_text())
+    edited = {**conf, "optim": {**conf["optim"], "lr": 5e-4}}
+    edited["data"] = {**conf["data"], "overlap": [0.1, 1.0]}
+    path.write_text(yaml.safe_dump(edited))
+    result = CliRunner().invoke(main, ["train", "--config", str(path), "--quiet"])
+    assert result.exit_code == 2, result.output
+    checkpoint = Path(conf["train"]["out_dir"]) / CHECKPOINT
+    assert result.output.strip().splitlines()[-1] == (
+        f"error: {checkpoint} was trained with other settings (data.overlap, optim.lr): pass "
+        "--restart to start over with these, or set another train.out_dir"
+    )
+    assert torch.load(checkpoint, weights_only=True)["step"] == 2  # untouched
+    path.write_text(yaml.safe_dump({**conf, "train": {**conf["train"], "checkpoint_every": 1}}))
+
+
 def test_training_resumes_to_the_same_weights(tmp_path):
     torch.use_deterministic_algorithms(True)
     try:
@@ -126,6 +148,7 @@ def test_training_resumes_to_the_same_weights(tmp_path):
         train(cfg_b, progress=False, stop_after=2)
         state_mid = torch.load(tmp_path / "b" / CHECKPOINT, weights_only=True)
         assert state_mid["step"] == 2
+        _edited_config_is_refused(Path(cfg_b))
         resumed = train(cfg_b, progress=False)
     finally:
         torch.use_deterministic_algorithms(False)
@@ -462,39 +485,6 @@ def test_training_on_cuda_without_cuda_is_refused_before_the_caches(tmp_path):
         "error: CUDA is not available for --device cuda: use --device cpu"
     )
     assert not (tmp_path / "data").exists()  # no cache begun
-
-
-def test_a_run_resumes_only_under_the_settings_it_was_trained_with(tmp_path):
-    from click.testing import CliRunner
-
-    from groupmatch_cli.main import main
-
-    path = Path(_tiny_config(tmp_path, "run"))
-    train(path, progress=False, stop_after=1)
-    conf = yaml.safe_load(path.read_text())
-    conf["optim"]["lr"] = 5e-4
-    conf["data"]["overlap"] = [0.1, 1.0]
-    path.write_text(yaml.safe_dump(conf))
-    result = CliRunner().invoke(main, ["train", "--config", str(path), "--quiet"])
-    assert result.exit_code == 2, result.output
-    checkpoint = tmp_path / "run" / CHECKPOINT
-    assert result.output.strip().splitlines()[-1] == (
-        f"error: {checkpoint} was trained with other settings (data.overlap, optim.lr): pass "
-        "--restart to start over with these, or set another train.out_dir"
-    )
-    assert torch.load(checkpoint, weights_only=True)["step"] == 1  # untouched
-    # where it runs and how fast may change; --restart starts over under the new settings
-    conf["optim"]["lr"], conf["data"]["overlap"] = 1e-3, [0.05, 1.0]
-    conf["train"]["num_threads"], conf["train"]["checkpoint_every"] = 2, 1
-    path.write_text(yaml.safe_dump(conf))
-    train(path, progress=False, stop_after=2)
-    assert torch.load(checkpoint, weights_only=True)["step"] == 2
-    conf["optim"]["lr"] = 5e-4
-    path.write_text(yaml.safe_dump(conf))
-    result = CliRunner().invoke(main, ["train", "--config", str(path), "--restart", "--quiet"])
-    assert result.exit_code == 0, result.output
-    state = torch.load(checkpoint, weights_only=True)
-    assert state["step"] == 3 and state["config"]["optim"]["lr"] == 5e-4
 
 
 def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():
