@@ -7,9 +7,10 @@
                             and only these are ever replaced or removed by a rerun
 
 Sharpness is the variance of the Laplacian of the frame in grey, at most 480 pixels a side:
-of the frames of one interval, the one least blurred by motion. Times are the frame index
-over the video's frame rate. A rerun with the same settings leaves frames whose bytes are the
-same untouched (their times too), so a reconstruction of the folder sees no photo replaced.
+of the frames of one interval, the one least blurred by motion. Times are the frames'
+timestamps (variable frame rates too), or the index over the frame rate where there are none.
+A rerun with the same settings leaves frames whose bytes are the same untouched (their times
+too), so a reconstruction of the folder sees no photo replaced.
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ def sharpness(frame: np.ndarray) -> float:
 
 
 def open_video(video: Path) -> tuple[cv2.VideoCapture, float]:
-    """The capture of ``video`` and its frame rate; a one-line error for what is no video."""
+    """The capture of ``video`` and its frame rate (30 where it records none); a one-line
+    error for what is no video."""
     if not video.exists():
         raise GroupmatchError(f"video {video} does not exist: pass a video file")
     if video.is_dir():
@@ -48,14 +50,14 @@ def open_video(video: Path) -> tuple[cv2.VideoCapture, float]:
             "reconstructed as it is)"
         )
     capture = cv2.VideoCapture(str(video))
-    rate = capture.get(cv2.CAP_PROP_FPS) if capture.isOpened() else 0.0
-    if not capture.isOpened() or not np.isfinite(rate) or rate <= 0:
+    if not capture.isOpened():
         capture.release()
         raise GroupmatchError(
             f"cannot decode {video} as a video: convert it first (e.g. ffmpeg -i {video} "
             "-c:v libx264 video.mp4)"
         )
-    return capture, float(rate)
+    rate = capture.get(cv2.CAP_PROP_FPS)
+    return capture, float(rate) if np.isfinite(rate) and rate > 0 else 30.0
 
 
 def extract_frames(
@@ -101,7 +103,11 @@ def extract_frames(
             ok, frame = capture.read()
             if not ok:
                 break
-            here = int(np.floor(index / rate * fps + 1e-9))  # the interval of this frame
+            # the frame's time: its timestamp (phones record variable frame rates), or its
+            # index over the frame rate where the backend gives none
+            msec = capture.get(cv2.CAP_PROP_POS_MSEC)
+            seconds = msec / 1000 if msec > 0 or index == 0 else index / rate
+            here = int(np.floor(seconds * fps + 1e-9))  # the interval of this frame
             if here != interval and best is not None:
                 write(best[1])
                 best = None
