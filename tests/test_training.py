@@ -288,7 +288,7 @@ def test_training_mixes_homography_groups_and_logs_curves(tmp_path, caplog):
 
     import cv2
 
-    from groupmatch.training.train import BEST, CURVES
+    from groupmatch.training.train import BEST, CURVES, STEP_EXPORT
 
     rng = np.random.default_rng(1)
     (tmp_path / "tex" / "bsds500").mkdir(parents=True)
@@ -327,6 +327,16 @@ def test_training_mixes_homography_groups_and_logs_curves(tmp_path, caplog):
         assert reference[kind]["pairs"] == val[0]["val"][kind]["pairs"]
         assert 0 <= reference[kind]["auc@5"] <= 100
     assert (tmp_path / "h" / BEST).is_file()
+    # every validated file is kept, the best among them as it is
+    steps = [r["step"] for r in val[1:]]
+    kept = {
+        s: torch.load(tmp_path / "h" / STEP_EXPORT.format(step=s), weights_only=True) for s in steps
+    }
+    best_step = max(
+        steps, key=lambda s: (next(r for r in val if r["step"] == s)["val"]["score"], -s)
+    )
+    best_file = torch.load(tmp_path / "h" / BEST, weights_only=True)
+    assert all(torch.equal(best_file[k], kept[best_step][k]) for k in best_file)
     assert cv2.imread(str(tmp_path / "h" / CURVES)).shape[0] > 100
     # both kinds of scene were built; the validation photo is not among the training ones
     from groupmatch.training.batching import load_scene

@@ -15,6 +15,7 @@ it) on ``train.device``, validates periodically, and writes into ``train.out_dir
     curves.png        those curves (rewritten at every validation)
     comatcher_mv.pt   the multi-view modules in fp16 (``CoMatcher.multiview_state_dict``)
     comatcher_mv_best.pt  the same at the best validation score so far
+    comatcher_mv_step00200.pt ...  the same at each validation (a few MB each)
 
 A run stopped at any point resumes from its last checkpoint and ends with the same weights as an
 uninterrupted run (on CPU).
@@ -57,6 +58,7 @@ from .records import save_atomic
 CHECKPOINT = "checkpoint.pt"
 EXPORT = "comatcher_mv.pt"
 BEST = "comatcher_mv_best.pt"  # the multi-view modules at the best validation score so far
+STEP_EXPORT = "comatcher_mv_step{step:05d}.pt"  # the same at each validation
 CURVES = "curves.png"
 
 logger = logging.getLogger("groupmatch")
@@ -347,6 +349,9 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
         if val_scenes and (step % tconf["val_every"] == 0 or step == steps):
             metrics = validate_kinds(model, val_scenes, conf)
             _log(log_path, {"step": step, "val": metrics, "seconds": time.time() - t0})
+            # each validated file is kept: a later choice on the tuning split may weigh more
+            # than the score (the look-alike matches, SfM), and a checkpoint holds only the last
+            export_weights(model, out_dir / STEP_EXPORT.format(step=step))
             if metrics["score"] > best.get("score", -1.0):
                 best = {"step": step, "score": metrics["score"]}
                 export_weights(model, out_dir / BEST)
