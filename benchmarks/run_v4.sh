@@ -2,7 +2,9 @@
 # CoMatcher version 4 from a bare checkout to its evaluation, in one resumable command: version 3
 # put in place as the starting file, then `groupmatch train` (it builds what it lacks: version
 # 2's synthetic and homography caches, each real scene's features, reference and labels; then
-# 3000 steps, checkpoints every 20), then benchmarks/eval_candidate.sh on the best file. Every
+# 3000 steps, checkpoints every 20), then benchmarks/eval_candidate.sh on the file that
+# benchmarks/pick_candidate.py chooses (the best real AUC@5 among the validated steps whose
+# look-alike matches are at most LightGlue's; else the best file). Every
 # step skips what is done, so after a session ends the same command goes on; out/ is never
 # committed, and a new machine starts it again from the beginning (about 10 h on 2 cores).
 #
@@ -18,6 +20,8 @@ fi
 export PYTHONUNBUFFERED=1
 echo "training $(date)"
 .venv/bin/groupmatch train --config configs/train_comatcher_v4.yaml
-echo "evaluation $(date)"
-bash benchmarks/eval_candidate.sh out/training/v4/run/comatcher_mv_best.pt v4
+# the file chosen by the rule docs/models.md sets before the run (curves.pick_step)
+PICK=$(.venv/bin/python benchmarks/pick_candidate.py out/training/v4/run)
+echo "evaluation of $PICK $(date)"
+bash benchmarks/eval_candidate.sh "$PICK" v4
 echo "done $(date)"

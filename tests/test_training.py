@@ -497,6 +497,28 @@ def test_training_on_cuda_without_cuda_is_refused_before_the_caches(tmp_path):
     assert not (tmp_path / "data").exists()  # no cache begun
 
 
+def test_the_file_to_evaluate_is_picked_by_the_rule_set_before_the_run():
+    from groupmatch.training.curves import pick_step
+
+    def val(step, auc, lookalike, score=None):
+        real = {"auc@5": auc, "lookalike_matches_per_pair": lookalike}
+        return {"step": step, "val": {"real": real, "score": auc if score is None else score}}
+
+    start = {**val(0, 43.2, 50.1), "lightglue": {"real": {"auc@5": 37.9,
+             "lookalike_matches_per_pair": 38.4}}}  # fmt: skip
+    log = [start, val(200, 44.0, 45.0), val(400, 41.6, 32.4), val(600, 42.5, 38.4),
+           val(800, 42.5, 30.0)]  # fmt: skip
+    # 400, 600 and 800 are at most LightGlue's 38.4; 600 and 800 tie on AUC: the earlier
+    assert pick_step(log) == (600, "the best real AUC@5 (42.50) of the 3 steps with "
+                              "look-alike matches at most LightGlue's 38.4")  # fmt: skip
+    # none down there: the best score, as the best file; the untrained step never counts
+    assert pick_step(log[:2]) == (200, "the best score (no step at most LightGlue's 38.4 matches)")
+    plain = [{"step": s, "val": {"score": v}} for s, v in [(0, 99.0), (200, 40.0), (400, 41.0)]]
+    assert pick_step(plain) == (400, "the best score (no look-alike pairs in the log)")
+    with pytest.raises(ValueError, match="no validation after step 0"):
+        pick_step(plain[:1])
+
+
 def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():
     """Views 0-2 see one side, 3-4 the other; the pipeline matches 0-3, 1-3 and 0-4 across (a
     symmetric object). Each look-alike pair gives a group: the look-alike with the views

@@ -52,6 +52,30 @@ def late_trend(val: list[dict], steps: int, fraction: float = 0.2) -> dict | Non
     }
 
 
+def pick_step(val: list[dict], kind: str = "real") -> tuple[int, str]:
+    """The validated step to evaluate further (``val`` as :func:`read_log` gives them, the
+    untrained step 0 left out), and why: the best ``kind`` AUC@5 among the steps whose matches
+    on look-alike pairs are at most adaptive LightGlue's on the same pairs (the step-0 record's
+    ``lightglue``); where none is, or the log has no look-alike pairs, the best score (the
+    run's best file). Ties go to the earlier step, as the best file does."""
+    key = "lookalike_matches_per_pair"
+    trained = [r for r in val if r["step"] > 0]
+    if not trained:
+        raise ValueError("the log holds no validation after step 0")
+    best = max(trained, key=lambda r: (r["val"]["score"], -r["step"]))
+    line = next((r["lightglue"].get(kind, {}) for r in val if "lightglue" in r), {}).get(key)
+    if line is None:
+        return best["step"], "the best score (no look-alike pairs in the log)"
+    below = [r for r in trained if r["val"].get(kind, {}).get(key, np.inf) <= line]
+    if not below:
+        return best["step"], f"the best score (no step at most LightGlue's {line:.1f} matches)"
+    pick = max(below, key=lambda r: (r["val"][kind]["auc@5"], -r["step"]))
+    return pick["step"], (
+        f"the best {kind} AUC@5 ({pick['val'][kind]['auc@5']:.2f}) of the "
+        f"{len(below)} steps with look-alike matches at most LightGlue's {line:.1f}"
+    )
+
+
 def trend_message(trend: dict | None) -> str:
     """One line for a :func:`late_trend` record (or its None)."""
     if trend is None:
@@ -94,4 +118,4 @@ def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
     return write_picture(png_path, np.concatenate(rows, 0))
 
 
-__all__ = ["late_trend", "plot_log", "read_log", "trend_message"]
+__all__ = ["late_trend", "pick_step", "plot_log", "read_log", "trend_message"]
