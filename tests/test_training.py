@@ -509,7 +509,7 @@ def test_the_file_to_evaluate_is_picked_by_the_rule_set_before_the_run():
     log = [start, val(200, 44.0, 45.0), val(400, 41.6, 32.4), val(600, 42.5, 38.4),
            val(800, 42.5, 30.0)]  # fmt: skip
     # 400, 600 and 800 are at most LightGlue's 38.4; 600 and 800 tie on AUC: the earlier
-    assert pick_step(log) == (600, "the best real AUC@5 (42.50) of the 3 steps with "
+    assert pick_step(log) == (600, "the best real AUC@5 (42.50) of 3 steps with "
                               "look-alike matches at most LightGlue's 38.4")  # fmt: skip
     # none down there: the best score, as the best file; the untrained step never counts
     assert pick_step(log[:2]) == (200, "the best score (no step at most LightGlue's 38.4 matches)")

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..text import plural
 from ..viz import draw_curves, write_picture
 
 
@@ -71,8 +72,8 @@ def pick_step(val: list[dict], kind: str = "real") -> tuple[int, str]:
         return best["step"], f"the best score (no step at most LightGlue's {line:.1f} matches)"
     pick = max(below, key=lambda r: (r["val"][kind]["auc@5"], -r["step"]))
     return pick["step"], (
-        f"the best {kind} AUC@5 ({pick['val'][kind]['auc@5']:.2f}) of the "
-        f"{len(below)} steps with look-alike matches at most LightGlue's {line:.1f}"
+        f"the best {kind} AUC@5 ({pick['val'][kind]['auc@5']:.2f}) of "
+        f"{plural(len(below), 'step')} with look-alike matches at most LightGlue's {line:.1f}"
     )
 
 
