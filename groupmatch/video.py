@@ -56,6 +56,7 @@ def open_video(video: Path) -> tuple[cv2.VideoCapture, float]:
             f"cannot decode {video} as a video: convert it first (e.g. ffmpeg -i {video} "
             "-c:v libx264 video.mp4)"
         )
+    capture.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)  # a phone's rotation metadata applied
     rate = capture.get(cv2.CAP_PROP_FPS)
     return capture, float(rate) if np.isfinite(rate) and rate > 0 else 30.0
 
