@@ -94,8 +94,8 @@ RESIZE_HELP = "Longest image side for feature extraction, in pixels."
     type=click.Choice(["retrieval", "exhaustive", "sequential"]),
     help="Which pairs to match: retrieval: those of the overlap estimate (pairs.txt); "
     "exhaustive: every pair; sequential: video frames in name order, each with the next "
-    "few frames (the window) and its most similar frames further on. "
-    f"{config_default('pairs.mode')}",
+    "few frames (the window) and its most similar frames further on (groupmatch frames "
+    f"extracts them from a video). {config_default('pairs.mode')}",
 )
 @click.option(
     "--window",
