@@ -39,6 +39,13 @@ def sharpness(frame: np.ndarray) -> float:
     return float(cv2.Laplacian(grey, cv2.CV_64F).var())
 
 
+def undecodable(video: Path, why: str = "") -> GroupmatchError:
+    return GroupmatchError(
+        f"cannot decode {video} as a video: {why}convert it first (e.g. ffmpeg -i {video} "
+        "-c:v libx264 video.mp4)"
+    )
+
+
 def open_video(video: Path) -> tuple[cv2.VideoCapture, float]:
     """The capture of ``video`` and its frame rate (30 where it records none); a one-line
     error for what is no video."""
@@ -52,10 +59,7 @@ def open_video(video: Path) -> tuple[cv2.VideoCapture, float]:
     capture = cv2.VideoCapture(str(video))
     if not capture.isOpened():
         capture.release()
-        raise GroupmatchError(
-            f"cannot decode {video} as a video: convert it first (e.g. ffmpeg -i {video} "
-            "-c:v libx264 video.mp4)"
-        )
+        raise undecodable(video)
     capture.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)  # a phone's rotation metadata applied
     rate = capture.get(cv2.CAP_PROP_FPS)
     return capture, float(rate) if np.isfinite(rate) and rate > 0 else 30.0
@@ -100,7 +104,11 @@ def extract_frames(
         bar = tqdm(total=total, desc="frames", unit="frame", disable=not progress)
         best: tuple[float, np.ndarray] | None = None
         interval, index = 0, 0
-        while max_frames is None or len(written) < max_frames:
+
+        def room() -> bool:
+            return max_frames is None or len(written) < max_frames
+
+        while room():
             ok, frame = capture.read()
             if not ok:
                 break
@@ -118,16 +126,13 @@ def extract_frames(
                 best = (score, frame)
             index += 1
             bar.update()
-        if best is not None and (max_frames is None or len(written) < max_frames):
+        if best is not None and room():
             write(best[1])
         bar.close()
     finally:
         capture.release()
     if not written:
-        raise GroupmatchError(
-            f"cannot decode {video} as a video: no frame could be read; convert it first (e.g. "
-            f"ffmpeg -i {video} -c:v libx264 video.mp4)"
-        )
+        raise undecodable(video, "no frame could be read; ")
     names = [p.name for p in written]
     claim_folder(out_dir, names, MANIFEST, "frames", "the frames")  # the frames written alone
     return written
