@@ -127,10 +127,15 @@ def data_stats(scenes: list[dict]) -> dict:
     }
 
 
+def source_mix(dconf: dict) -> dict[str, float]:
+    """``data.mix``: each source's share of the training groups (synthetic alone if unset)."""
+    return dconf.get("mix") or {"synthetic": 1.0}
+
+
 def cache_dirs(dconf: dict) -> list[Path]:
     """The folders whose label caches :func:`load_splits` may write: ``data.root`` (synthetic
     and homography groups) and ``data.real.cache`` when ``data.mix`` uses them."""
-    mix = dconf.get("mix") or {"synthetic": 1.0}
+    mix = source_mix(dconf)
     dirs = []
     if mix.get("synthetic", 0) > 0 or mix.get("homography", 0) > 0:
         dirs.append(Path(dconf["root"]))
@@ -142,7 +147,7 @@ def cache_dirs(dconf: dict) -> list[Path]:
 def load_splits(dconf: dict, split: str, progress: bool) -> dict[str, list[dict]]:
     """The scenes of ``split`` by kind (``synthetic``, ``homography``, ``real``); a kind whose
     share in ``data.mix`` is 0 is not built."""
-    mix = dconf.get("mix") or {"synthetic": 1.0}
+    mix = source_mix(dconf)
     unknown = set(mix) - set(SOURCES)
     if unknown:
         raise GroupmatchError(
