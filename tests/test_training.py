@@ -11,6 +11,7 @@ import pytest
 import torch
 import yaml
 
+from groupmatch.errors import GroupmatchError
 from groupmatch.synthetic import synthesize
 from groupmatch.synthetic.geometry import load_ground_truth, project_keypoints, true_matches
 from groupmatch.training.batching import _remap
@@ -201,6 +202,94 @@ def test_confidence_bce_trains_comatchers_own_heads():
     grads = torch.autograd.grad(conf, heads)
     assert conf.item() > 0
     assert all(g.abs().sum() > 0 for g in grads)  # every layer's head gets a gradient
+
+
+def test_pair_weights_set_each_pairs_share_of_the_group_loss():
+    """Weights [1, 0] give pair 0's loss alone, [2, 2] the plain mean; the confidence term
+    is weighted the same way."""
+    from groupmatch.models.comatcher import group_inputs
+    from groupmatch.training.batching import pair_weights
+    from groupmatch.training.losses import (
+        assignment_nll,
+        comatcher_loss,
+        confidence_bce,
+        confidence_targets,
+    )
+    from groupmatch.training.model import build_model, forward_with_layers
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(1)
+
+    def feats(n):
+        return {
+            "keypoints": rng.uniform(0, 100, (n, 2)).astype(np.float32),
+            "descriptors": rng.normal(size=(n, 128)).astype(np.float32),
+            "image_size": np.array([100, 100]),
+        }
+
+    data = group_inputs(feats(24), [feats(20), feats(20)], None)
+    data["labels0"] = torch.from_numpy(rng.integers(-1, 24, (2, 20)))
+    data["labels1"] = torch.full((2, 24), -1)
+    model = build_model({}).train()
+    pred, layer_scores = forward_with_layers(model, data)
+    per_pair = assignment_nll(pred["log_assignment"], data["labels0"], data["labels1"]).detach()
+    targets = confidence_targets(layer_scores, pred["matches0"], 0.1)
+    conf_pairs = confidence_bce(pred["confidences"], targets, data.get("mask_s")).detach()
+    assert abs(float(per_pair[0] - per_pair[1])) > 1e-3  # the pairs' losses differ
+
+    def loss(weights):
+        w = None if weights is None else torch.tensor(weights)
+        return comatcher_loss(pred, layer_scores, data, 1.0, pair_weights=w)
+
+    first = loss([1.0, 0.0])
+    assert float(first["nll"]) == pytest.approx(float(per_pair[0]), rel=1e-5)
+    assert first["conf"].item() == pytest.approx(float(conf_pairs[0]), rel=1e-5)
+    plain, doubled = loss(None), loss([2.0, 2.0])
+    assert float(plain["nll"]) == pytest.approx(float(per_pair.mean()), rel=1e-5)
+    assert doubled["total"].item() == pytest.approx(plain["total"].item(), rel=1e-5)
+    with pytest.raises(ValueError, match=r"expected shape \(2,\), got \(3,\)"):
+        loss([1.0, 1.0, 1.0])
+
+    group = {"sources": [4, 7, 9], "lookalike": [False, True, False]}
+    assert pair_weights(group, 0.25).tolist() == [1.0, 0.25, 1.0]
+    assert pair_weights({"sources": [4, 7]}, 0.25).tolist() == [1.0, 1.0]  # no flags: synthetic
+    for bad in (-0.5, "half", True):
+        with pytest.raises(
+            GroupmatchError, match="optim.lookalike_weight is .*: set a weight of 0"
+        ):
+            pair_weights(group, bad)
+
+
+def test_training_weights_lookalike_pairs_by_the_setting(tmp_path, monkeypatch):
+    import groupmatch.training.train as train_module
+
+    seen = []
+    weigh, loss = train_module.pair_weights, train_module.comatcher_loss
+
+    def recording_weights(group, weight):
+        seen.append(("weight", weight))
+        return weigh(group, weight)
+
+    def recording_loss(*args):
+        seen.append(("loss", args[-1].tolist()))
+        return loss(*args)
+
+    monkeypatch.setattr(train_module, "pair_weights", recording_weights)
+    monkeypatch.setattr(train_module, "comatcher_loss", recording_loss)
+    path = Path(_tiny_config(tmp_path, "w"))
+    conf = yaml.safe_load(path.read_text())
+    conf["optim"]["steps"], conf["optim"]["lookalike_weight"] = 1, 0.25
+    path.write_text(yaml.safe_dump(conf))
+    train(path, progress=False)
+    # checked before the caches, then once a group; synthetic groups have no look-alikes
+    m = next(v for k, v in seen if k == "loss")
+    assert seen == [("weight", 0.25), ("weight", 0.25), ("loss", m)] and m == [1.0] * len(m)
+    conf["optim"]["lookalike_weight"] = -1
+    path.write_text(yaml.safe_dump(conf))
+    seen.clear()
+    with pytest.raises(GroupmatchError, match="optim.lookalike_weight is -1: set a weight of 0"):
+        train(path, progress=False, resume=False)
+    assert seen == [("weight", -1)]  # refused before any cache or step
 
 
 def test_homography_groups_have_exact_labels_and_tracks(tmp_path):

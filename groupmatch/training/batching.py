@@ -108,6 +108,21 @@ def group_batch(
     return data
 
 
+def pair_weights(group: dict, lookalike_weight: float = 1.0) -> torch.Tensor:
+    """(M,) float: the weight of each source's pair in its group's loss, ``lookalike_weight``
+    for a look-alike source (the group's ``lookalike`` flags), 1 for the others."""
+    if (
+        isinstance(lookalike_weight, bool)
+        or not isinstance(lookalike_weight, int | float)
+        or not lookalike_weight >= 0
+    ):
+        raise GroupmatchError(
+            f"optim.lookalike_weight is {lookalike_weight}: set a weight of 0 or more"
+        )
+    flags = group.get("lookalike") or [False] * len(group["sources"])
+    return torch.tensor([lookalike_weight if f else 1.0 for f in flags], dtype=torch.float32)
+
+
 def data_stats(scenes: list[dict]) -> dict:
     """Counts for the model card: scenes, images, groups, mean keypoints and labels per pair."""
     groups = [g for s in scenes for g in s["groups"]]

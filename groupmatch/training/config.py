@@ -55,6 +55,8 @@ default_config = {
         "alpha": 1.0,
         "deep_supervision": True,
         "batch_groups": 1,  # groups per step (their gradients accumulate)
+        # weight of a look-alike source's pair (data.real.lookalikes) in its group's loss
+        "lookalike_weight": 1.0,
     },
     "train": {
         "out_dir": "out/training/run",

@@ -67,23 +67,32 @@ def comatcher_loss(
     alpha: float = 1.0,
     deep_supervision: bool = True,
     filter_threshold: float = 0.1,
+    pair_weights: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """The loss of one group.
 
     pred: CoMatcher output (``log_assignment`` (M, N+1, T+1), ``matches0`` (M, N),
     ``confidences`` (L-1, M, N)); layer_scores: log assignments of layers 0..L-2 through each
-    layer's match head (confidences[k] belongs to layer k's output). Returns ``total`` (scalar),
-    ``nll`` (scalar, last layer), ``nll_layers`` (L,) and ``conf`` (scalar) for logging.
+    layer's match head (confidences[k] belongs to layer k's output); pair_weights (M,) the
+    weight of each pair in the group's mean (None: equal). Returns ``total`` (scalar), ``nll``
+    (scalar, last layer), ``nll_layers`` (L,) and ``conf`` (scalar) for logging.
     """
     labels0, labels1 = data["labels0"], data["labels1"]
     final = assignment_nll(pred["log_assignment"], labels0, labels1)  # (M,)
+    if pair_weights is None:
+        pair_weights = final.new_ones(final.shape)
+    elif pair_weights.shape != final.shape:
+        raise ValueError(
+            f"pair_weights: expected shape {tuple(final.shape)}, got {tuple(pair_weights.shape)}"
+        )
+    weights = pair_weights.to(final) / pair_weights.sum().clamp(min=1e-12)
     per_layer = [assignment_nll(s, labels0, labels1) for s in layer_scores] + [final]
-    nll_layers = torch.stack([x.mean() for x in per_layer])
+    nll_layers = torch.stack([(x * weights).sum() for x in per_layer])
     nll = nll_layers.mean() if deep_supervision else nll_layers[-1]
     conf = pred["log_assignment"].new_zeros(())
     if alpha and len(layer_scores) and pred["confidences"].numel():
         targets = confidence_targets(layer_scores, pred["matches0"], filter_threshold)
-        conf = confidence_bce(pred["confidences"], targets, data.get("mask_s")).mean()
+        conf = (confidence_bce(pred["confidences"], targets, data.get("mask_s")) * weights).sum()
     return {
         "total": nll + alpha * conf,
         "nll": nll_layers[-1].detach(),

@@ -40,7 +40,7 @@ from ..errors import GroupmatchError
 from ..io import output_lock
 from ..models.comatcher import MULTIVIEW_PREFIXES
 from ..models.weights import select_device
-from .batching import cache_dirs, group_batch, load_splits
+from .batching import cache_dirs, group_batch, load_splits, pair_weights
 from .config import default_config, load_config
 from .curves import late_trend, plot_log, read_log, trend_message
 from .losses import comatcher_loss
@@ -260,6 +260,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     ckpt_path, log_path = out_dir / CHECKPOINT, out_dir / tconf["log"]
     check_init(mconf)
     device = select_device(tconf.get("device") or "cpu")  # before hours of caches, not after
+    pair_weights({"sources": []}, oconf["lookalike_weight"])  # a bad weight likewise
     if resume and ckpt_path.is_file():
         check_resumable(ckpt_path, conf)
 
@@ -313,6 +314,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
             scene, group = items[kind][int(rng.integers(len(items[kind])))]
             data = group_batch(scene, group, conf["data"]["max_keypoints"], negatives)
             data = {k: v.to(device) for k, v in data.items()}
+            weights = pair_weights(group, oconf["lookalike_weight"]).to(device)
             pred, layer_scores = forward_with_layers(model, data)
             losses = comatcher_loss(
                 pred,
@@ -321,6 +323,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
                 oconf["alpha"],
                 oconf["deep_supervision"],
                 model.conf["filter_threshold"],
+                weights,
             )
             (losses["total"] / batch).backward()
             terms.append({k: float(losses[k].detach()) for k in ("total", "nll", "conf")})
