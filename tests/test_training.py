@@ -173,13 +173,11 @@ def test_training_resumes_to_the_same_weights(tmp_path):
     assert steps == [1, 2, 3]
 
 
-def test_confidence_bce_trains_comatchers_own_heads():
+def _random_group(seed: int) -> dict:
+    """CoMatcher inputs of a target (24 points) and two sources (20), random labels."""
     from groupmatch.models.comatcher import group_inputs
-    from groupmatch.training.losses import comatcher_loss
-    from groupmatch.training.model import build_model, forward_with_layers, set_trainable
 
-    torch.manual_seed(0)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
 
     def feats(n):
         return {
@@ -191,6 +189,15 @@ def test_confidence_bce_trains_comatchers_own_heads():
     data = group_inputs(feats(24), [feats(20), feats(20)], None)
     data["labels0"] = torch.from_numpy(rng.integers(-1, 24, (2, 20)))
     data["labels1"] = torch.full((2, 24), -1)
+    return data
+
+
+def test_confidence_bce_trains_comatchers_own_heads():
+    from groupmatch.training.losses import comatcher_loss
+    from groupmatch.training.model import build_model, forward_with_layers, set_trainable
+
+    torch.manual_seed(0)
+    data = _random_group(seed=0)
     model = build_model({})
     names = set_trainable(model)
     assert any(n.startswith("token_confidence.") for n in names)
@@ -207,7 +214,6 @@ def test_confidence_bce_trains_comatchers_own_heads():
 def test_pair_weights_set_each_pairs_share_of_the_group_loss():
     """Weights [1, 0] give pair 0's loss alone, [2, 2] the plain mean; the confidence term
     is weighted the same way."""
-    from groupmatch.models.comatcher import group_inputs
     from groupmatch.training.batching import pair_weights
     from groupmatch.training.losses import (
         assignment_nll,
@@ -218,18 +224,7 @@ def test_pair_weights_set_each_pairs_share_of_the_group_loss():
     from groupmatch.training.model import build_model, forward_with_layers
 
     torch.manual_seed(0)
-    rng = np.random.default_rng(1)
-
-    def feats(n):
-        return {
-            "keypoints": rng.uniform(0, 100, (n, 2)).astype(np.float32),
-            "descriptors": rng.normal(size=(n, 128)).astype(np.float32),
-            "image_size": np.array([100, 100]),
-        }
-
-    data = group_inputs(feats(24), [feats(20), feats(20)], None)
-    data["labels0"] = torch.from_numpy(rng.integers(-1, 24, (2, 20)))
-    data["labels1"] = torch.full((2, 24), -1)
+    data = _random_group(seed=1)
     model = build_model({}).train()
     pred, layer_scores = forward_with_layers(model, data)
     per_pair = assignment_nll(pred["log_assignment"], data["labels0"], data["labels1"]).detach()
