@@ -56,9 +56,8 @@ from groupmatch.evaluate import evaluate, model_covisibility, poses, vector_angl
 from groupmatch.io import read_pairs
 from groupmatch.mapping import mapper_options, model_stats
 from groupmatch.mapping import reconstruct as map_database
-from groupmatch.pipeline import reconstruct, stage_grouping, start_from_features
+from groupmatch.pipeline import matching_schedule, reconstruct, stage_grouping, start_from_features
 from groupmatch.reference import REFERENCE, read_reference
-from groupmatch.schedule import make_schedule
 from groupmatch.stages import peak_memory_mb, reset_peak_memory
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -262,12 +261,9 @@ def how_matched(out: Path) -> dict[tuple[str, str], str]:
     (connecting's LightGlue), "pass of k" (a CoMatcher pass of k sources) or "pairwise"; its
     schedule rebuilt from groups.json and pairs.txt as the pipeline builds it."""
     names = (out / "images.txt").read_text().split()
-    index = {n: i for i, n in enumerate(names)}
-    groups = stage_grouping(out, names, load_config())  # its groups.json, in the run's order
-    schedule = make_schedule(
-        [[index[n] for n in g] for g in groups],
-        [(index[a], index[b]) for a, b in read_pairs(out / "pairs.txt")],
-    )
+    config = load_config(out / "config.yaml")  # the run's own (matcher.pass_min_overlap)
+    groups = stage_grouping(out, names, config)  # its groups.json, in the run's order
+    schedule = matching_schedule(out, names, groups, read_pairs(out / "pairs.txt"), config)
     kinds = {p: "in a group" for pairs in schedule.intra.values() for p in pairs}
     kinds |= {p: f"pass of {len(q.sources)}" for q in schedule.passes for p in q.pairs}
     kinds |= {p: "pairwise" for p in schedule.pairwise}

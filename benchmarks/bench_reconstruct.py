@@ -16,7 +16,9 @@ apart (``disk_comatcher_SUFFIX``), e.g. ``--methods disk+comatcher --reuse-featu
 out/training/v2/run_late/comatcher_mv_best.pt --suffix v2``; ``--weights untrained`` gives zero
 gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation on or off,
 ``--target-cross`` / ``--no-target-cross`` the Target Cross blocks, ``--rematch-below N``
-matches pass pairs left with fewer than N matches again with LightGlue (``matcher.rematch_below``).
+matches pass pairs left with fewer than N matches again with LightGlue (``matcher.rematch_below``),
+``--pass-min-overlap X`` leaves pairs the overlap estimate gives less than X out of the passes
+(``matcher.pass_min_overlap``).
 ``kangaroo-wide`` and ``milk-wide`` are wide-baseline subsets of the real validation sets,
 ``kangaroo-all`` and ``milk-all`` the whole sets (tuning data: dense captures, as a collection).
 """
@@ -178,6 +180,7 @@ def run_groupmatch(
     correlation: bool | None = None,
     target_cross: bool | None = None,
     rematch_below: int | None = None,
+    pass_min_overlap: float | None = None,
 ) -> dict:
     features, matcher = method.split("+")
     matcher, _, score_norm = matcher.partition("@")
@@ -192,6 +195,7 @@ def run_groupmatch(
                 **({} if correlation is None else {"correlation": correlation}),
                 **({} if target_cross is None else {"target_cross": target_cross}),
                 **({} if rematch_below is None else {"rematch_below": rematch_below}),
+                **({} if pass_min_overlap is None else {"pass_min_overlap": pass_min_overlap}),
             },
             "camera": {"model": model, "params": params},
             "grouping": {"score_norm": score_norm or "group"},
@@ -256,6 +260,11 @@ def main() -> None:
         type=int,
         help="matcher.rematch_below: pass pairs with fewer matches go to LightGlue too",
     )
+    parser.add_argument(
+        "--pass-min-overlap",
+        type=float,
+        help="matcher.pass_min_overlap: pairs the overlap estimate gives less go to LightGlue",
+    )
     args = parser.parse_args()
 
     rows = []
@@ -293,6 +302,7 @@ def main() -> None:
                     args.correlation,
                     args.target_cross,
                     args.rematch_below,
+                    args.pass_min_overlap,
                 )
                 features_of.setdefault(kind, out / "features.h5")
             wall = time.perf_counter() - start

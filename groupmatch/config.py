@@ -79,6 +79,13 @@ class MatcherConfig:
     # Off: on the tuning scenes, before the gate, it gained -0.15 to +0.28 AUC@5 for +34-50%
     # matching time (docs/pipeline.md, "Matching schedule"); the gated option is not measured
     rematch_below: int = 0
+    # CoMatcher: a pair between groups joins a pass only where the overlap estimate gives it at
+    # least this (either way); below, LightGlue matches it on its own (0: every pair the pairs
+    # stage gives, retrieval's candidates included; schedule.make_schedule's pass_edges). Why:
+    # on statue-of-liberty nearly all pairs of opposite views are retrieval candidates the
+    # estimate puts under 0.1, and passes of 3-4 sources gave them about twice LightGlue's
+    # inliers (docs/benchmarks.md); not yet measured, so off
+    pass_min_overlap: float = 0.0
 
 
 @dataclass
@@ -215,6 +222,7 @@ def validate(config: Config, source: str) -> Config:
         f"a file with matcher.type {config.matcher.type} ({UNTRAINED!r} is for comatcher)",
     )
     need(config.matcher.batch_size >= 1, "matcher.batch_size", "at least 1")
+    need(0 <= config.matcher.pass_min_overlap <= 1, "matcher.pass_min_overlap", "in [0, 1]")
     need(0 <= config.matcher.filter_threshold < 1, "matcher.filter_threshold", "in [0, 1)")
     ratio = config.matcher.ratio_test
     need(ratio is None or 0 < ratio <= 1, "matcher.ratio_test", "in (0, 1] (or null)")

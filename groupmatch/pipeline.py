@@ -369,7 +369,7 @@ def stage_grouping(out_dir: Path, names: list[str], config: Config) -> list[list
 
     path = out_dir / "groups.json"
     if not path.exists():
-        overlap = np.load(out_dir / "overlap.npy", allow_pickle=False)
+        overlap = read_overlap(out_dir)
         params = {**vars(config.grouping), "min_overlap": config.pairs.min_overlap}
         groups = group_images(overlap, **params)
         write_groups(path, [[names[i] for i in g] for g in groups], params)
@@ -380,6 +380,30 @@ def stage_grouping(out_dir: Path, names: list[str], config: Config) -> list[list
     # changed collection forms again from the same photos is then the same work, kept
     index = {n: i for i, n in enumerate(names)}
     return [sorted(g, key=index.__getitem__) for g in groups]
+
+
+def read_overlap(out_dir: Path) -> np.ndarray:
+    """The overlap stage's co-visibility estimate (n x n, in ``images.txt``'s order)."""
+    return np.load(out_dir / "overlap.npy", allow_pickle=False)
+
+
+def matching_schedule(
+    out_dir: Path,
+    names: list[str],
+    groups: list[list[str]],
+    pairs: list[tuple[str, str]],
+    config: Config,
+):
+    """The matching schedule of a groupwise run (``schedule.make_schedule`` over image
+    indices); with ``matcher.pass_min_overlap`` only the pairs the overlap estimate gives that
+    much join passes."""
+    from .schedule import covisible_edges, make_schedule
+
+    index = {n: i for i, n in enumerate(names)}
+    edges = [(index[a], index[b]) for a, b in pairs]
+    threshold = config.matcher.pass_min_overlap
+    in_passes = covisible_edges(edges, read_overlap(out_dir), threshold) if threshold else None
+    return make_schedule([[index[n] for n in g] for g in groups], edges, in_passes)
 
 
 def group_size_histogram(groups) -> dict[str, int]:
@@ -585,7 +609,7 @@ def _run_stages(
 
     if config.matcher.type == "comatcher":
         from . import connecting, groupwise
-        from .schedule import make_schedule, schedule_stats
+        from .schedule import schedule_stats
 
         with stage("grouping"):
             groups = stage_grouping(out_dir, names, config)
@@ -607,10 +631,7 @@ def _run_stages(
                 progress=progress,
                 min_track_score=config.connecting.min_track_score,
             )
-        index = {n: i for i, n in enumerate(names)}
-        schedule = make_schedule(
-            [[index[n] for n in g] for g in groups], [(index[a], index[b]) for a, b in pairs]
-        )
+        schedule = matching_schedule(out_dir, names, groups, pairs, config)
         with stage("matching"):
             run_counts = groupwise.run(
                 schedule,
@@ -624,9 +645,7 @@ def _run_stages(
                 progress=progress,
                 executor=executor,
                 rematch_below=config.matcher.rematch_below,
-                covisible=np.load(out_dir / "overlap.npy", allow_pickle=False)
-                if config.matcher.rematch_below
-                else None,
+                covisible=read_overlap(out_dir) if config.matcher.rematch_below else None,
             )
         cache.keep_only(set())
         # connecting matched every member pair of a group, co-visible or not

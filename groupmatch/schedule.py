@@ -11,6 +11,9 @@ Given the groups and the co-visible pairs (edges of the overlap graph):
   cannot see the target, so their attention over it is noise that the multi-view correlation
   would spread to their track mates, and each source costs a forward pass of its own.
 - A pass left with one source is a plain pairwise LightGlue match.
+- Optionally (``pass_edges``, the pipeline's ``matcher.pass_min_overlap``) only some pairs
+  between groups may be in a pass, e.g. those the overlap estimate sees as co-visible; the
+  others (retrieval's candidates that may be look-alikes) are matched pairwise.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -49,15 +54,22 @@ def _key(i: int, j: int) -> tuple[int, int]:
     return (i, j) if i < j else (j, i)
 
 
-def make_schedule(groups: Sequence[Sequence[int]], edges: Iterable[tuple[int, int]]) -> Schedule:
-    """Plan the matching of every edge (co-visible pair, either order) exactly once."""
+def make_schedule(
+    groups: Sequence[Sequence[int]],
+    edges: Iterable[tuple[int, int]],
+    pass_edges: Iterable[tuple[int, int]] | None = None,
+) -> Schedule:
+    """Plan the matching of every edge (co-visible pair, either order) exactly once. With
+    ``pass_edges`` only those of the edges between groups go into passes (and choose each
+    group pair's direction); the other edges between groups are matched pairwise."""
     group_of = {img: g for g, members in enumerate(groups) for img in members}
     edge_set = {_key(i, j) for i, j in edges if i != j}
     missing = {i for e in edge_set for i in e} - set(group_of)
     if missing:
         raise ValueError(f"images {sorted(missing)} are in an edge but in no group")
+    in_passes = edge_set if pass_edges is None else edge_set & {_key(i, j) for i, j in pass_edges}
     neighbours: dict[int, set[int]] = defaultdict(set)
-    for i, j in edge_set:
+    for i, j in in_passes:
         neighbours[i].add(j)
         neighbours[j].add(i)
 
@@ -72,7 +84,9 @@ def make_schedule(groups: Sequence[Sequence[int]], edges: Iterable[tuple[int, in
 
     passes: list[Pass] = []
     pairwise: list[tuple[int, int]] = []
-    for (ga, gb), pairs in sorted(between.items()):
+    for (ga, gb), all_pairs in sorted(between.items()):
+        pairs = [p for p in all_pairs if p in in_passes]
+        pairwise += [p for p in all_pairs if p not in in_passes]
         targets_in_b = {x for p in pairs for x in p if group_of[x] == gb}
         targets_in_a = {x for p in pairs for x in p if group_of[x] == ga}
         src = ga if len(targets_in_b) <= len(targets_in_a) else gb
@@ -84,6 +98,14 @@ def make_schedule(groups: Sequence[Sequence[int]], edges: Iterable[tuple[int, in
             else:
                 passes.append(Pass(src, sources, t))
     return Schedule(intra, passes, pairwise)
+
+
+def covisible_edges(
+    edges: Iterable[tuple[int, int]], overlap: np.ndarray, min_overlap: float
+) -> list[tuple[int, int]]:
+    """The edges to which the overlap estimate (n x n) gives at least ``min_overlap`` either
+    way."""
+    return [(i, j) for i, j in edges if max(overlap[i, j], overlap[j, i]) >= min_overlap]
 
 
 def schedule_stats(schedule: Schedule) -> dict:

@@ -42,6 +42,8 @@ DERIVED_FILES = {"report.html", "report"}
 # settings no stage depends on (image_list: the image names themselves are kept in state.json)
 RESUMABLE_KEYS = {"device", "executor.type", "executor.address", "executor.num_cpus", "image_list"}
 # where the pipeline's grouping reads its input (``groupmatch group`` records its own paths)
+# matcher settings of the passes alone (the matching stage's, not connecting's)
+PASS_SETTINGS = ("rematch_below", "pass_min_overlap")
 PIPELINE_GROUPING_SOURCE = {"overlap": "overlap.npy", "names": "images.txt", "symmetrize": None}
 
 
@@ -104,11 +106,12 @@ def stage_settings(config: dict, images: list[str] | None = None) -> dict[str, d
         PIPELINE_GROUPING_SOURCE,
     )
     connecting = _pick(config, "matcher", "connecting", "camera", "verification.max_error", "seed")
-    # rematching follows the passes: the intra-group pairs do not depend on it
-    connecting["matcher"] = {k: v for k, v in config["matcher"].items() if k != "rematch_below"}
+    # rematching and the pass gate follow the passes: the intra-group pairs do not depend on them
+    connecting["matcher"] = {k: v for k, v in config["matcher"].items() if k not in PASS_SETTINGS}
     matcher = dict(config["matcher"])
-    if not matcher.get("rematch_below"):  # off: recorded as the runs before the option were
-        matcher.pop("rematch_below", None)
+    for key in PASS_SETTINGS:  # off: recorded as the runs before the options were
+        if not matcher.get(key):
+            matcher.pop(key, None)
     weights = comatcher_weights(matcher["weights"]) if comatcher else matcher["weights"]
     if weights is not None:  # the file's content: a retrained file is matched again
         matcher["weights_sha1"] = file_digest(weights)

@@ -112,17 +112,20 @@ def test_every_setting_belongs_to_a_stage_or_changes_no_output():
 
     config = Config().to_dict()  # CoMatcher: every stage takes part
     recorded = set()
-    rematching = {**config, "matcher": {**config["matcher"], "rematch_below": 30}}
-    for variant in (config, rematching):  # rematch_below is recorded when it is on
+    passes = {"rematch_below": 30, "pass_min_overlap": 0.1}
+    rematching = {**config, "matcher": {**config["matcher"], **passes}}
+    for variant in (config, rematching):  # the pass settings are recorded when they are on
         for mode in ("retrieval", "sequential"):  # pairs.window and loop_candidates: sequential's
             with_mode = {**variant, "pairs": {**variant["pairs"], "mode": mode}}
             for settings in stage_settings(with_mode).values():
                 recorded |= _leaves(settings)
     assert _leaves(config) - recorded == RESUMABLE_KEYS
-    # rematching redoes the matching stage, not connecting; off, the runs before it match
-    on, off = stage_settings(rematching), stage_settings(config)
-    assert on["matching"] != off["matching"] and on["connecting"] == off["connecting"]
-    assert "rematch_below" not in off["matching"]["matcher"]
+    # each pass setting redoes the matching stage, not connecting; off, the runs before it match
+    off = stage_settings(config)
+    for key, value in passes.items():
+        on = stage_settings({**config, "matcher": {**config["matcher"], key: value}})
+        assert on["matching"]["matcher"][key] == value and on["connecting"] == off["connecting"]
+        assert key not in off["matching"]["matcher"]
     # ... and recorded only there: another window keeps a retrieval run's files
     other = {**config, "pairs": {**config["pairs"], "window": 3}}
     assert stage_settings(other) == stage_settings(config)

@@ -140,6 +140,52 @@ def _timings(out):
     return json.loads((out / "summary.json").read_text())["timings"]
 
 
+def test_pass_min_overlap_matches_the_pairs_under_it_pairwise(eight_images, tmp_path, one_thread):
+    """matcher.pass_min_overlap: pass pairs that the overlap estimate gives less leave the
+    passes for LightGlue on their own (matches.h5: no pass context); the groups' tracks stay."""
+    from groupmatch.io import names_to_pair, pair_contexts
+
+    settings = {"features": {"type": "disk", "max_keypoints": 256}}
+    out = tmp_path / "out"
+    before = groupmatch.reconstruct(eight_images, out, _config_of(settings), progress=False)
+    names = (out / "images.txt").read_text().split()
+    overlap = np.load(out / "overlap.npy")
+    estimate = {  # pair key (either order) -> the estimate's larger value
+        names_to_pair(a, b): max(overlap[i, j], overlap[j, i])
+        for i, a in enumerate(names)
+        for j, b in enumerate(names)
+    }
+    passed = {
+        k: estimate[k] for k, c in pair_contexts(out / "matches.h5").items() if c and "sources" in c
+    }
+    values = sorted(set(passed.values()))
+    assert len(passed) >= 4 and len(values) >= 2, passed
+    threshold = float(values[len(values) // 2])  # some pass pairs under it, some above
+    stamps = _stamps(out)
+    gated = {**settings, "matcher": {"pass_min_overlap": threshold}}
+    after = groupmatch.reconstruct(eight_images, out, _config_of(gated), progress=False)
+    # matching's matches.h5 holds connecting's pairs too, so both are redone; the same tracks
+    redone = "connecting, matching, verification, mapping"
+    assert f"settings changed (matcher.pass_min_overlap): redoing {redone}\n" in _log(out)
+    assert _stamps(out)["tracks.h5"][0] == stamps["tracks.h5"][0]
+    contexts = pair_contexts(out / "matches.h5")
+    now_passed = {k for k, c in contexts.items() if c and "sources" in c}
+    left = {k for k, v in passed.items() if v < threshold}
+    assert left and all(estimate[k] >= threshold for k in now_passed)
+    flipped = {"/".join(k.split("/")[::-1]): c for k, c in contexts.items()}
+    assert all({**flipped, **contexts}.get(k, "absent") is None for k in left)  # on their own
+    # others may leave too: a pass left with one source is a pairwise match
+    assert after["pass_pairs"] == len(now_passed) <= before["pass_pairs"] - len(left)
+    assert after["intra_pairs"] == before["intra_pairs"] and after["pairs"] == before["pairs"]
+    assert after["pairwise_pairs"] == before["pairs"] - before["intra_pairs"] - len(now_passed)
+    assert after["registered"] == 8
+    bad = {**settings, "matcher": {"pass_min_overlap": 1.5}}
+    with pytest.raises(
+        GroupmatchError, match=r"matcher.pass_min_overlap must be in \[0, 1\], got 1.5"
+    ):
+        groupmatch.reconstruct(eight_images, out, _config_of(bad), progress=False)
+
+
 @pytest.mark.parametrize("method", ["sift+nn", "disk+comatcher"])
 def test_changing_the_mapper_redoes_only_mapping(eight_images, tmp_path, one_thread, method):
     features, matcher = method.split("+")

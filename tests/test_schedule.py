@@ -65,3 +65,45 @@ def test_random_graphs_cover_each_pair_exactly_once(seed):
         assert len(p.sources) >= 2
         assert all(tuple(sorted((x, p.target))) in set(edges) for x in p.sources)
         assert p.target not in groups[p.group]
+
+
+def test_pass_edges_leave_the_other_pairs_between_groups_to_pairwise():
+    """Groups {0,1,2} and {3,4}: of the cross edges 0-3, 1-3, 2-3, 1-4 only 0-3 and 2-3 may be
+    in a pass; 1-3 and 1-4 go pairwise, inside-group pairs stay with connecting."""
+    groups = [[0, 1, 2], [3, 4]]
+    edges = [(0, 1), (1, 2), (0, 3), (3, 1), (2, 3), (1, 4), (3, 4)]
+    s = make_schedule(groups, edges, pass_edges=[(3, 0), (2, 3), (0, 1)])
+    assert s.intra == {0: [(0, 1), (1, 2)], 1: [(3, 4)]}
+    assert s.passes == [Pass(0, (0, 2), 3)]
+    assert sorted(s.pairwise) == [(1, 3), (1, 4)]
+    # with one pass edge left a target, the pass is a pairwise match
+    s = make_schedule(groups, edges, pass_edges=[(0, 3)])
+    assert s.passes == [] and sorted(s.pairwise) == [(0, 3), (1, 3), (1, 4), (2, 3)]
+    # a pass edge that is not an edge is not matched
+    s = make_schedule(groups, edges, pass_edges=[(0, 3), (2, 3), (0, 4), (2, 4)])
+    assert s.passes == [Pass(0, (0, 2), 3)] and sorted(s.pairwise) == [(1, 3), (1, 4)]
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_random_pass_edges_still_cover_each_pair_exactly_once(seed):
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.integers(2, 25))
+    perm = rng.permutation(n).tolist()
+    groups = [perm[k : k + 4] for k in range(0, n, 4)]
+    edges = [(i, j) for i, j in itertools.combinations(range(n), 2) if rng.random() < 0.5]
+    allowed = {e for e in edges if rng.random() < 0.5}
+    s = make_schedule(groups, edges, pass_edges=[(j, i) for i, j in allowed])  # reversed
+    covered = _covered(s)
+    assert sorted(covered) == sorted(set(covered)) and set(covered) == set(edges)
+    assert all(tuple(sorted(p)) in allowed for q in s.passes for p in q.pairs)
+    assert make_schedule(groups, edges, pass_edges=edges) == make_schedule(groups, edges)
+
+
+def test_covisible_edges_keep_the_pairs_the_estimate_gives_enough_either_way():
+    from groupmatch.schedule import covisible_edges
+
+    overlap = np.array([[1.0, 0.3, 0.0], [0.05, 1.0, 0.1], [0.0, 0.02, 1.0]])
+    edges = [(0, 1), (1, 2), (0, 2), (2, 1)]
+    assert covisible_edges(edges, overlap, 0.1) == [(0, 1), (1, 2), (2, 1)]
+    assert covisible_edges(edges, overlap, 0.2) == [(0, 1)]
+    assert covisible_edges(edges, overlap, 0.0) == edges
