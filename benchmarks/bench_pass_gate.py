@@ -1,9 +1,10 @@
-"""How well the overlap estimate tells look-alike pairs from co-visible ones (``matcher.pass_min_overlap``).
+"""How well the overlap estimate tells look-alike pairs from co-visible ones (pass gate).
 
 For each real scene whose label cache the training built (``out/real/<scene>``: the pipeline's
 overlap stage on its DISK features, and the reference geometry), the pipeline's pairs are split
-by their reference co-visibility (``tracks.track_covisibility`` of the reference points): look-alike
-(at most 0.02, the training's ``lookalike_max_covisibility``), co-visible (at least 0.1) and the rest.
+by their reference co-visibility (``tracks.track_covisibility`` of the reference points):
+look-alike (at most 0.02, the training's ``lookalike_max_covisibility``), co-visible (at least
+0.1) and the rest.
 For each threshold X the table gives the share of each kind the estimate puts under X: the pairs
 ``matcher.pass_min_overlap: X`` would take out of the passes (matched by LightGlue alone).
 
