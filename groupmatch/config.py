@@ -272,22 +272,33 @@ def merge(config: Config, data: dict, source: str = "config") -> Config:
     return validate(out, source)
 
 
+def read_config_file(path: Path | str, what: str = "config") -> dict:
+    """The mapping of sections a YAML config file holds ({} for an empty file); a file that
+    cannot be read, is not YAML or holds something else is a one-line GroupmatchError."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise GroupmatchError(f"cannot read {what} {path}: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc).split("\n")[0]
+        raise GroupmatchError(f"{what} {path} is not valid YAML{where}: {problem}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        kind = type(data).__name__
+        raise GroupmatchError(f"{what} {path} must be a mapping of sections, got a {kind}")
+    return data
+
+
 def load_config(path: Path | str | None = None, overrides: dict | None = None) -> Config:
     """Defaults, then the YAML file, then ``overrides`` (nested dict, e.g. from CLI flags)."""
     config = Config()
     if path is not None:
-        path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text())
-        except OSError as exc:
-            raise GroupmatchError(f"cannot read config {path}: {exc.strerror}") from None
-        except yaml.YAMLError as exc:
-            raise GroupmatchError(
-                f"config {path} is not valid YAML: {exc}".split("\n")[0]
-            ) from None
-        if data is not None:
-            if not isinstance(data, dict):
-                raise GroupmatchError(f"config {path} must be a mapping of sections")
+        data = read_config_file(path)
+        if data:
             config = merge(config, data, str(path))
     if overrides:
         config = merge(config, overrides, "command line")

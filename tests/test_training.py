@@ -276,15 +276,15 @@ def test_training_weights_lookalike_pairs_by_the_setting(tmp_path, monkeypatch):
     conf["optim"]["steps"], conf["optim"]["lookalike_weight"] = 1, 0.25
     path.write_text(yaml.safe_dump(conf))
     train(path, progress=False)
-    # checked before the caches, then once a group; synthetic groups have no look-alikes
+    # once a group; synthetic groups have no look-alikes
     m = next(v for k, v in seen if k == "loss")
-    assert seen == [("weight", 0.25), ("weight", 0.25), ("loss", m)] and m == [1.0] * len(m)
+    assert seen == [("weight", 0.25), ("loss", m)] and m == [1.0] * len(m)
     conf["optim"]["lookalike_weight"] = -1
     path.write_text(yaml.safe_dump(conf))
     seen.clear()
-    with pytest.raises(GroupmatchError, match="optim.lookalike_weight is -1: set a weight of 0"):
+    with pytest.raises(GroupmatchError, match="optim.lookalike_weight must be at least 0, got -1"):
         train(path, progress=False, resume=False)
-    assert seen == [("weight", -1)]  # refused before any cache or step
+    assert seen == []  # refused as the config is read
 
 
 def test_homography_groups_have_exact_labels_and_tracks(tmp_path):
@@ -533,6 +533,46 @@ def test_a_misspelt_training_setting_is_named(tmp_path):
     assert result.output.strip().splitlines()[-1] == (
         f"error: {path}: unknown setting train.out_dirr (did you mean out_dir?)"
     )
+
+
+def test_a_malformed_training_config_is_one_line_naming_the_setting(tmp_path):
+    """Each was a traceback (a section that is not a mapping, YAML that does not parse) or
+    misread (a list taken for section names, lr: 1e-4 read as text and failing hours later)."""
+    from click.testing import CliRunner
+
+    from groupmatch_cli.main import main
+
+    path = tmp_path / "c.yaml"
+    mapping = "must be a mapping of its settings"
+    for text, message in [
+        ("- data\n- optim\n", "must be a mapping of sections, got a list"),
+        ("optim: 5\n", f"optim {mapping} (optim: {{key: value, ...}}), got 5"),
+        ("data: {real: [a]}\n", f"data.real {mapping} (real: {{key: value, ...}}), got ['a']"),
+        (": : :\n", "is not valid YAML (line 1, column 1): expected <block end>, but found ':'"),
+        ("optim: {lr: 1e-4}\n", "optim.lr must be int or float, got '1e-4' "
+                                "(YAML reads 1e-4 as text: write it with a point, e.g. 1.0e-4)"),
+        ("optim: {steps: 30.5}\n", "optim.steps must be int, got 30.5"),
+        ("model: {correlation: 1}\n", "model.correlation must be bool, got 1"),
+        ("data: {presets: occluded}\n", "data.presets must be list, got 'occluded'"),
+        ("data: {real: {lookalikes: many}}\n", "data.real.lookalikes must be int, got 'many'"),
+        ("train: {val_groups: all}\n", "train.val_groups must be int or dict, got 'all'"),
+        ("train: {checkpoint_every: 0}\n", "train.checkpoint_every must be at least 1, got 0"),
+        ("optim: {lr: -0.1}\n", "optim.lr must be at least 0, got -0.1"),
+    ]:  # fmt: skip
+        path.write_text(text)
+        whole_file = message.startswith(("must be a mapping of sections", "is not valid YAML"))
+        message = f"training config {path} {message}" if whole_file else f"{path}: {message}"
+        with pytest.raises(GroupmatchError) as err:
+            load_config(path)
+        assert str(err.value) == message
+    result = CliRunner().invoke(main, ["train", "--config", str(path)])
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert result.output.strip().splitlines()[-1] == f"error: {message}"
+    # None keeps meaning off or all, and the other types a setting takes pass
+    path.write_text(
+        "data: {textures: null, max_keypoints: null}\ntrain: {val_groups: {real: null}}\n"
+    )
+    assert load_config(path)["train"]["val_groups"] == {"real": None}
 
 
 def test_a_second_training_on_the_same_run_or_caches_is_refused(tmp_path):

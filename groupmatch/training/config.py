@@ -6,8 +6,7 @@ import copy
 import difflib
 from pathlib import Path
 
-import yaml
-
+from ..config import read_config_file
 from ..errors import GroupmatchError
 
 default_config = {
@@ -93,18 +92,18 @@ def load_config(path: Path | str, overrides: dict | None = None) -> dict:
     path = Path(path)
     if not path.is_file():
         raise GroupmatchError(f"Training config {path} does not exist.")
-    user = yaml.safe_load(path.read_text()) or {}
+    user = read_config_file(path, "training config")
     check_settings(user, path)
-    return _merge(_merge(default_config, user), overrides or {})
+    conf = _merge(_merge(default_config, user), overrides or {})
+    check_values(conf, path)
+    return conf
 
 
 def check_settings(user: dict, path: Path | str) -> None:
     """A section or setting the training does not know (a typo would otherwise leave the
     default in place without a word) is a GroupmatchError naming it, with the nearest known
     one."""
-    from .homography import default_homography
     from .model import MODEL_KEYS
-    from .real import default_real
 
     unknown = set(user) - set(default_config)
     if unknown:
@@ -113,20 +112,79 @@ def check_settings(user: dict, path: Path | str) -> None:
             f"(expected {', '.join(default_config)})."
         )
 
-    data = user.get("data") if isinstance(user.get("data"), dict) else {}
-    sections = [(name, user[name], set(defaults)) for name, defaults in default_config.items()
-                if isinstance(user.get(name), dict)]  # fmt: skip
-    sections += [
-        (f"data.{name}", data[name], set(defaults))
-        for name, defaults in (("real", default_real), ("homography", default_homography))
-        if isinstance(data.get(name), dict)
-    ]
-    for where, given, known in sections:
-        known |= set(MODEL_KEYS) if where == "model" else set()
+    for where, given, defaults in _sections(user, path):
+        known = set(defaults) | (set(MODEL_KEYS) if where == "model" else set())
         for key in sorted(set(given) - known):
             near = difflib.get_close_matches(key, sorted(known), n=1)
             hint = f"did you mean {near[0]}?" if near else f"known: {', '.join(sorted(known))}"
             raise GroupmatchError(f"{path}: unknown setting {where}.{key} ({hint})")
 
 
-__all__ = ["check_settings", "default_config", "load_config"]
+def _sections(conf: dict, path: Path | str) -> list[tuple[str, dict, dict]]:
+    """(name, given settings, defaults) of each section a config holds; a section that is not
+    a mapping is a GroupmatchError."""
+    from .homography import default_homography
+    from .real import default_real
+
+    out = []
+    for name, defaults in default_config.items():
+        out.append((name, conf.get(name), defaults))
+    data = conf.get("data")
+    for name, defaults in (("real", default_real), ("homography", default_homography)):
+        out.append((f"data.{name}", data.get(name) if isinstance(data, dict) else None, defaults))
+    for where, given, _ in out:
+        if given is not None and not isinstance(given, dict):
+            raise GroupmatchError(
+                f"{path}: {where} must be a mapping of its settings ({where.split('.')[-1]}: "
+                f"{{key: value, ...}}), got {given!r}"
+            )
+    return [(where, given, defaults) for where, given, defaults in out if given]
+
+
+# settings that take another type than their default's, and the least value of some
+OTHER_TYPES = {"train.val_groups": (int, dict)}
+AT_LEAST = {
+    "optim.steps": 0, "optim.batch_groups": 1, "optim.warmup": 0, "optim.lookalike_weight": 0,
+    "optim.lr": 0, "train.checkpoint_every": 1, "train.log_every": 1, "train.val_every": 0,
+    "data.max_keypoints": 1, "data.images_per_scene": 2,
+}  # fmt: skip
+
+
+def _allowed_types(default) -> tuple[type, ...]:
+    if isinstance(default, bool):
+        return (bool,)
+    if isinstance(default, float):
+        return (int, float)
+    return (list,) if isinstance(default, tuple) else (type(default),)
+
+
+def check_values(conf: dict, path: Path | str) -> None:
+    """Each setting of the merged config has its default's type (None is taken: it means
+    off or all where a setting allows it) and the least values of ``AT_LEAST``; a
+    GroupmatchError names the first that does not."""
+    for where, given, defaults in _sections(conf, path):
+        for key, value in given.items():
+            name, default = f"{where}.{key}", defaults.get(key)
+            if value is None or (default is None and name not in OTHER_TYPES):
+                continue
+            allowed = OTHER_TYPES.get(name) or _allowed_types(default)
+            if not isinstance(value, allowed) or (isinstance(value, bool) and bool not in allowed):
+                names = " or ".join(t.__name__ for t in allowed)
+                hint = ""
+                if isinstance(value, str) and float in allowed and _is_number(value):
+                    hint = f" (YAML reads {value} as text: write it with a point, e.g. 1.0e-4)"
+                raise GroupmatchError(f"{path}: {name} must be {names}, got {value!r}{hint}")
+            least = AT_LEAST.get(name)
+            if least is not None and isinstance(value, int | float) and not value >= least:
+                raise GroupmatchError(f"{path}: {name} must be at least {least}, got {value!r}")
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+__all__ = ["check_settings", "check_values", "default_config", "load_config"]

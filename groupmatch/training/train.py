@@ -260,7 +260,6 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     ckpt_path, log_path = out_dir / CHECKPOINT, out_dir / tconf["log"]
     check_init(mconf)
     device = select_device(tconf.get("device") or "cpu")  # before hours of caches, not after
-    pair_weights({"sources": []}, oconf["lookalike_weight"])  # a bad weight likewise
     if resume and ckpt_path.is_file():
         check_resumable(ckpt_path, conf)
 
