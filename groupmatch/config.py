@@ -166,7 +166,19 @@ def _check_type(value, hint, where: str):
         ):
             return value
     names = " or ".join("null" if t is type(None) else t.__name__ for t in allowed)
-    raise GroupmatchError(f"{where} must be {names}, got {value!r}")
+    raise GroupmatchError(f"{where} must be {names}, got {value!r}{number_as_text(value, allowed)}")
+
+
+def number_as_text(value, allowed: tuple) -> str:
+    """The hint for a number YAML read as text (``1e-4``: YAML 1.1 wants ``1.0e-4``) where a
+    float is expected; "" for anything else."""
+    if not (isinstance(value, str) and float in allowed):
+        return ""
+    try:
+        float(value)
+    except ValueError:
+        return ""
+    return f" (YAML reads {value} as text: write it with a point, e.g. 1.0e-4)"
 
 
 def _merge(obj, data: dict, where: str, source: str):

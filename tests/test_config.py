@@ -38,7 +38,12 @@ def test_unknown_key_lists_valid_keys(tmp_path):
         ("features:\n  type: orb\n", "features.type must be one of disk, sift, got 'orb'"),
         ("features: 3\n", "features must be a mapping"),
         ("- a\n- b\n", "must be a mapping of sections"),
-        ("features: [\n", "is not valid YAML"),
+        ("features: [\n", "is not valid YAML (line 2, column 1): expected the node content"),
+        (
+            "verification: {max_error: 4e0}\n",
+            "verification.max_error must be float, got '4e0' (YAML reads 4e0 as text: write it "
+            "with a point, e.g. 1.0e-4)",
+        ),
     ],
 )
 def test_bad_values(tmp_path, text, message):

@@ -6,7 +6,7 @@ import copy
 import difflib
 from pathlib import Path
 
-from ..config import read_config_file
+from ..config import number_as_text, read_config_file
 from ..errors import GroupmatchError
 
 default_config = {
@@ -170,21 +170,11 @@ def check_values(conf: dict, path: Path | str) -> None:
             allowed = OTHER_TYPES.get(name) or _allowed_types(default)
             if not isinstance(value, allowed) or (isinstance(value, bool) and bool not in allowed):
                 names = " or ".join(t.__name__ for t in allowed)
-                hint = ""
-                if isinstance(value, str) and float in allowed and _is_number(value):
-                    hint = f" (YAML reads {value} as text: write it with a point, e.g. 1.0e-4)"
+                hint = number_as_text(value, allowed)
                 raise GroupmatchError(f"{path}: {name} must be {names}, got {value!r}{hint}")
             least = AT_LEAST.get(name)
             if least is not None and isinstance(value, int | float) and not value >= least:
                 raise GroupmatchError(f"{path}: {name} must be at least {least}, got {value!r}")
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 __all__ = ["check_settings", "check_values", "default_config", "load_config"]
