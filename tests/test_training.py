@@ -248,11 +248,6 @@ def test_pair_weights_set_each_pairs_share_of_the_group_loss():
     group = {"sources": [4, 7, 9], "lookalike": [False, True, False]}
     assert pair_weights(group, 0.25).tolist() == [1.0, 0.25, 1.0]
     assert pair_weights({"sources": [4, 7]}, 0.25).tolist() == [1.0, 1.0]  # no flags: synthetic
-    for bad in (-0.5, "half", True):
-        with pytest.raises(
-            GroupmatchError, match="optim.lookalike_weight is .*: set a weight of 0"
-        ):
-            pair_weights(group, bad)
 
 
 def test_training_weights_lookalike_pairs_by_the_setting(tmp_path, monkeypatch):

@@ -110,15 +110,8 @@ def group_batch(
 
 def pair_weights(group: dict, lookalike_weight: float = 1.0) -> torch.Tensor:
     """(M,) float: the weight of each source's pair in its group's loss, ``lookalike_weight``
-    for a look-alike source (the group's ``lookalike`` flags), 1 for the others."""
-    if (
-        isinstance(lookalike_weight, bool)
-        or not isinstance(lookalike_weight, int | float)
-        or not lookalike_weight >= 0
-    ):
-        raise GroupmatchError(
-            f"optim.lookalike_weight is {lookalike_weight}: set a weight of 0 or more"
-        )
+    for a look-alike source (the group's ``lookalike`` flags), 1 for the others (the config
+    checks the weight: ``config.AT_LEAST``)."""
     flags = group.get("lookalike") or [False] * len(group["sources"])
     return torch.tensor([lookalike_weight if f else 1.0 for f in flags], dtype=torch.float32)
 
