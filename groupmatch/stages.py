@@ -41,9 +41,9 @@ STAGE_FILES = {
 DERIVED_FILES = {"report.html", "report"}
 # settings no stage depends on (image_list: the image names themselves are kept in state.json)
 RESUMABLE_KEYS = {"device", "executor.type", "executor.address", "executor.num_cpus", "image_list"}
-# where the pipeline's grouping reads its input (``groupmatch group`` records its own paths)
 # matcher settings of the passes alone (the matching stage's, not connecting's)
 PASS_SETTINGS = ("rematch_below", "pass_min_overlap")
+# where the pipeline's grouping reads its input (``groupmatch group`` records its own paths)
 PIPELINE_GROUPING_SOURCE = {"overlap": "overlap.npy", "names": "images.txt", "symmetrize": None}
 
 
