@@ -305,11 +305,21 @@ def read_config_file(path: Path | str, what: str = "config") -> dict:
     return data
 
 
+# the sections of a training config (groupmatch.training.config.default_config), told apart
+# from the pipeline's so that one given to the wrong command is said so
+TRAINING_SECTIONS = ("data", "model", "optim", "train")
+
+
 def load_config(path: Path | str | None = None, overrides: dict | None = None) -> Config:
     """Defaults, then the YAML file, then ``overrides`` (nested dict, e.g. from CLI flags)."""
     config = Config()
     if path is not None:
         data = read_config_file(path)
+        if data and set(data) <= set(TRAINING_SECTIONS) and set(data) - {"model"}:
+            raise GroupmatchError(
+                f"{path} is a training config ({', '.join(data)}): pass it to groupmatch train "
+                "--config, or give reconstruct a pipeline config (configs/default.yaml)"
+            )
         if data:
             config = merge(config, data, str(path))
     if overrides:

@@ -210,3 +210,31 @@ def test_stage_records_hold_cpu_time_apart_from_wall_time(tmp_path):
     with records.run("overlap", {"x": 1}, None, None, again):
         pass
     assert again["overlap"] is None and old["seconds"] >= 0.3
+
+
+def test_a_config_given_to_the_wrong_command_is_said_so(tmp_path):
+    from groupmatch.config import TRAINING_SECTIONS
+    from groupmatch.training.config import default_config as training_defaults
+    from groupmatch.training.config import load_config as load_training_config
+
+    assert tuple(training_defaults) == TRAINING_SECTIONS
+    training = tmp_path / "t.yaml"
+    training.write_text("data: {root: x}\noptim: {lr: 1.0e-4}\n")
+    with pytest.raises(GroupmatchError) as err:
+        load_config(training)
+    assert str(err.value) == (
+        f"{training} is a training config (data, optim): pass it to groupmatch train --config, "
+        "or give reconstruct a pipeline config (configs/default.yaml)"
+    )
+    pipeline = tmp_path / "p.yaml"
+    pipeline.write_text("features: {type: sift}\nseed: 3\n")
+    with pytest.raises(GroupmatchError) as err:
+        load_training_config(pipeline)
+    assert str(err.value) == (
+        f"{pipeline} is a pipeline config (features, seed): pass it to groupmatch reconstruct "
+        "--config, or give train a training config (configs/train_comatcher_real.yaml)"
+    )
+    # a mix of both is a typo in one of them, named as before
+    pipeline.write_text("features: {type: sift}\noptim: {lr: 1.0e-4}\n")
+    with pytest.raises(GroupmatchError, match="Unknown sections in .*: features"):
+        load_training_config(pipeline)

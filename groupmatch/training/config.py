@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import copy
 import difflib
+from dataclasses import fields
 from pathlib import Path
 
-from ..config import number_as_text, read_config_file
+from ..config import Config, number_as_text, read_config_file
 from ..errors import GroupmatchError
 
 default_config = {
@@ -106,6 +107,11 @@ def check_settings(user: dict, path: Path | str) -> None:
     from .model import MODEL_KEYS
 
     unknown = set(user) - set(default_config)
+    if unknown == set(user) and unknown <= {f.name for f in fields(Config)}:
+        raise GroupmatchError(
+            f"{path} is a pipeline config ({', '.join(user)}): pass it to groupmatch reconstruct "
+            "--config, or give train a training config (configs/train_comatcher_real.yaml)"
+        )
     if unknown:
         raise GroupmatchError(
             f"Unknown sections in {path}: {', '.join(sorted(unknown))} "
