@@ -218,22 +218,19 @@ def test_a_config_given_to_the_wrong_command_is_said_so(tmp_path):
     from groupmatch.training.config import load_config as load_training_config
 
     assert tuple(training_defaults) == TRAINING_SECTIONS
-    training = tmp_path / "t.yaml"
+    training, pipeline = tmp_path / "t.yaml", tmp_path / "p.yaml"
     training.write_text("data: {root: x}\noptim: {lr: 1.0e-4}\n")
-    with pytest.raises(GroupmatchError) as err:
-        load_config(training)
-    assert str(err.value) == (
-        f"{training} is a training config (data, optim): pass it to groupmatch train --config, "
-        "or give reconstruct a pipeline config (configs/default.yaml)"
-    )
-    pipeline = tmp_path / "p.yaml"
     pipeline.write_text("features: {type: sift}\nseed: 3\n")
-    with pytest.raises(GroupmatchError) as err:
-        load_training_config(pipeline)
-    assert str(err.value) == (
-        f"{pipeline} is a pipeline config (features, seed): pass it to groupmatch reconstruct "
-        "--config, or give train a training config (configs/train_comatcher_real.yaml)"
-    )
+    for load, path, message in [
+        (load_config, training, "is a training config (data, optim): pass it to groupmatch "
+         "train --config, or give reconstruct a pipeline config (configs/default.yaml)"),
+        (load_training_config, pipeline, "is a pipeline config (features, seed): pass it to "
+         "groupmatch reconstruct --config, or give train a training config "
+         "(configs/train_comatcher_real.yaml)"),
+    ]:  # fmt: skip
+        with pytest.raises(GroupmatchError) as err:
+            load(path)
+        assert str(err.value) == f"{path} {message}"
     # a mix of both is a typo in one of them, named as before
     pipeline.write_text("features: {type: sift}\noptim: {lr: 1.0e-4}\n")
     with pytest.raises(GroupmatchError, match="Unknown sections in .*: features"):
