@@ -19,6 +19,9 @@ are stored at 1024 px at most). Methods (``--methods``):
   pipeline's mapper options;
 - ``ray``: the default once more from scratch with ``--executor ray`` (a local Ray instance):
   it must give the same model;
+- ``variant``: the default on the default's features (copied) with ``--weights FILE`` (a
+  multi-view file, e.g. a training candidate) and/or ``--pass-min-overlap X``, named
+  ``default_SUFFIX`` by ``--suffix`` (required), so candidates sit beside the shipped default;
 - ``default-global``, ``lightglue-global``: that run's database mapped again with
   ``--mapper global`` (GLOMAP), the mapping step alone.
 
@@ -64,8 +67,9 @@ ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "datasets" / "real"
 CACHE = ROOT / "out" / "real"  # build_real_reference.py's references
 PER_IMAGE = {"south-building": False, "statue-of-liberty": True}
-METHODS = ("default", "lightglue", "colmap", "ray", "default-global", "lightglue-global")
-DISK_DATABASES = ("default", "lightglue", "ray")  # the methods that build a DISK database
+METHODS = (
+    "default", "lightglue", "colmap", "ray", "default-global", "lightglue-global", "variant",
+)  # fmt: skip
 
 
 def photo_names(scene: str, first: int | None) -> list[str]:
@@ -73,16 +77,27 @@ def photo_names(scene: str, first: int | None) -> list[str]:
     return names[:first] if first else names
 
 
+def is_disk_database(method: str) -> bool:
+    """Whether the method's run builds a DISK database (the pipeline's runs)."""
+    return method in ("default", "lightglue", "ray") or method.startswith("default_")
+
+
 def pipeline_config(scene: str, method: str, work: Path, args) -> object:
     image_list = None
     if args.first:  # a smoke run on the first photos
         image_list = work / "images.txt"
         image_list.write_text("\n".join(photo_names(scene, args.first)) + "\n")
+    variant = {}
+    if method.startswith("default_"):  # the variant: the settings it was asked for
+        if args.weights is not None:
+            variant["weights"] = str(args.weights.resolve())
+        if args.pass_min_overlap is not None:
+            variant["pass_min_overlap"] = args.pass_min_overlap
     return load_config(
         None,
         {
             "features": {"resize_max": args.resize_max, "max_keypoints": args.max_keypoints},
-            "matcher": {"type": "lightglue" if method == "lightglue" else "comatcher"},
+            "matcher": {"type": "lightglue" if method == "lightglue" else "comatcher", **variant},
             "camera": {"mode": "per_image" if PER_IMAGE[scene] else "auto"},
             "executor": {"type": "ray" if method == "ray" else "local"},
             "image_list": None if image_list is None else str(image_list.resolve()),
@@ -93,7 +108,8 @@ def pipeline_config(scene: str, method: str, work: Path, args) -> object:
 def run_pipeline(scene: str, method: str, work: Path, args) -> dict:
     out = work / method
     config = pipeline_config(scene, method, work, args)
-    if method == "lightglue" and not (out / "config.yaml").is_file():
+    from_default = method == "lightglue" or method.startswith("default_")
+    if from_default and not (out / "config.yaml").is_file():
         start_from_features(out, work / "default" / "features.h5", config)  # the default's
     start = time.perf_counter()
     summary = reconstruct(REAL / scene / "images", out, config, progress=False)
@@ -107,7 +123,7 @@ def run_pipeline(scene: str, method: str, work: Path, args) -> dict:
         "model": str(out / "sparse" / "0"),
         "num_models": summary["num_models"],
     }
-    if method == "lightglue":
+    if from_default:
         row["same_pairs"] = _pairs(out) == _pairs(work / "default")
     return row
 
@@ -315,13 +331,24 @@ def main() -> None:
     parser.add_argument("--max-keypoints", type=int, default=1024)
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench_collections")
     parser.add_argument("--first", type=int, help="a smoke run on the first N photos only")
+    parser.add_argument("--weights", type=Path, help="the variant's multi-view file")
+    parser.add_argument("--pass-min-overlap", type=float, help="the variant's pass gate")
+    parser.add_argument("--suffix", help="the variant's name: default_SUFFIX")
     args = parser.parse_args()
+    if "variant" in args.methods:
+        if not args.suffix:
+            parser.error("--methods variant needs --suffix NAME (its runs: default_NAME)")
+        if args.weights is None and args.pass_min_overlap is None:
+            parser.error("--methods variant needs --weights FILE or --pass-min-overlap X")
+        if args.weights is not None and not args.weights.is_file():
+            parser.error(f"--weights {args.weights}: no such file")
     rows, recalls, sides = [], [], []
     for scene in args.scenes:
         work = args.work / (f"{scene}-first{args.first}" if args.first else scene)
         work.mkdir(parents=True, exist_ok=True)
         gt, ref_cost = reference(scene) if not args.first else (None, None)
-        methods = ["default", *(m for m in args.methods if m != "default")]
+        asked = [f"default_{args.suffix}" if m == "variant" else m for m in args.methods]
+        methods = ["default", *(m for m in asked if m != "default")]
         for method in methods:
             path = work / f"{method}.json"
             if path.is_file():
@@ -334,16 +361,18 @@ def main() -> None:
                 else:
                     row = run_pipeline(scene, method, work, args)
                 path.write_text(json.dumps(row, indent=1))
-            if method in args.methods:
+            if method in asked:
                 total = len(photo_names(scene, args.first))
                 rows.append((scene, method, row, metrics_of(row, gt, total)))
-        disk = [(mt, m) for sc, mt, _, m in rows if sc == scene and mt in DISK_DATABASES]
+        disk = [(mt, m) for sc, mt, _, m in rows if sc == scene and is_disk_database(mt)]
         if gt is not None and disk:
             off = set().union(*(m.get("images_above_30deg") or [] for _, m in disk))
             sides.append(f"{scene}: {len(off)} photos a DISK model turns > 30 deg off")
             kinds = how_matched(work / "default")
             for method, _ in disk:
-                report = opposite_views(work / method / "database.db", gt, off, kinds)
+                # a variant's own schedule (its pass gate moves pairs out of the passes)
+                own = how_matched(work / method) if method.startswith("default_") else kinds
+                report = opposite_views(work / method / "database.db", gt, off, own)
                 sides.append(f"{scene} {method}: {report}")
         if ref_cost:
             rows.append((scene, "COLMAP, every pair (the reference)", ref_cost, ref_cost))
