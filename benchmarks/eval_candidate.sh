@@ -10,6 +10,10 @@
 # The file is first exported as the shipped one is (fp16, compact, the depth threshold given:
 # out/training/TAG/export/TAG_dDD.pt). Runs go to out/bench/runs/<scene>/disk_comatcher_TAG-dDD;
 # the shipped default's runs are disk_comatcher_real-d95 (subsets, Strecha) and disk_comatcher.
+# Then the pass gate (matcher.pass_min_overlap, each X of GATES, default "0.1 0.2") on the
+# whole tuning sets, the candidate's and the shipped file's runs (disk_comatcher_TAG-dDD-gateX,
+# disk_comatcher_gateX), and last statue-of-liberty (bench_collections.py: the shipped default,
+# LightGlue and the candidate, out/bench_collections).
 set -u
 cd "$(dirname "$0")/.."
 W=${1:?the best.pt of a training run}
@@ -105,4 +109,33 @@ if step speed; then
   $B/bench_comatcher_speed.py --points 1024 2048 --sources 3 4 --repeats 5 \
     --weights "$F" "$SHIPPED" > "$E/speed.tmp" 2> "$E/speed.err"
   finish speed $?
+fi
+# the pass gate on the tuning collections: the candidate's and the shipped file's runs, gated
+GATES=${GATES:-0.1 0.2}
+gated=()
+for X in $GATES; do
+  for who in candidate shipped; do
+    if [ $who = candidate ]; then name=$SUFFIX-gate$X; weights=(--weights "$F" --correlation)
+    else name=gate$X; weights=(); fi
+    gated+=("disk_comatcher_$name")
+    if step "gate-$who-$X"; then
+      $B/bench_reconstruct.py --scenes milk-all kangaroo-all --methods disk+comatcher \
+        --reuse-features "${weights[@]}" --pass-min-overlap "$X" --suffix "$name" --work out/bench \
+        --json "$E/gate-$who-$X.json" > "$E/gate-$who-$X.tmp" 2> "$E/gate-$who-$X.err"
+      finish "gate-$who-$X" $?
+    fi
+  done
+done
+if step gate-seeds; then
+  $B/bench_sfm_seeds.py --work out/bench --scenes milk-all kangaroo-all --seeds 0 1 2 \
+    --methods disk_lightglue disk_comatcher "disk_comatcher_$SUFFIX" "${gated[@]}" \
+    --json "$E/gate-seeds.json" > "$E/gate-seeds.tmp" 2> "$E/gate-seeds.err"
+  finish gate-seeds $?
+fi
+# internet photos (a training scene of versions 3 and 4: not held out)
+if step statue; then
+  $B/bench_collections.py --scenes statue-of-liberty --methods default lightglue variant \
+    --weights "$F" --suffix "$SUFFIX" --work out/bench_collections \
+    > "$E/statue.tmp" 2> "$E/statue.err"
+  finish statue $?
 fi
