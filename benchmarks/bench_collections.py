@@ -77,9 +77,14 @@ def photo_names(scene: str, first: int | None) -> list[str]:
     return names[:first] if first else names
 
 
+def is_variant(method: str) -> bool:
+    """Whether ``method`` names a run of ``--methods variant`` (``default_SUFFIX``)."""
+    return method.startswith("default_")
+
+
 def is_disk_database(method: str) -> bool:
     """Whether the method's run builds a DISK database (the pipeline's runs)."""
-    return method in ("default", "lightglue", "ray") or method.startswith("default_")
+    return method in ("default", "lightglue", "ray") or is_variant(method)
 
 
 def pipeline_config(scene: str, method: str, work: Path, args) -> object:
@@ -88,7 +93,7 @@ def pipeline_config(scene: str, method: str, work: Path, args) -> object:
         image_list = work / "images.txt"
         image_list.write_text("\n".join(photo_names(scene, args.first)) + "\n")
     variant = {}
-    if method.startswith("default_"):  # the variant: the settings it was asked for
+    if is_variant(method):  # the settings it was asked for
         if args.weights is not None:
             variant["weights"] = str(args.weights.resolve())
         if args.pass_min_overlap is not None:
@@ -108,7 +113,7 @@ def pipeline_config(scene: str, method: str, work: Path, args) -> object:
 def run_pipeline(scene: str, method: str, work: Path, args) -> dict:
     out = work / method
     config = pipeline_config(scene, method, work, args)
-    from_default = method == "lightglue" or method.startswith("default_")
+    from_default = method == "lightglue" or is_variant(method)
     if from_default and not (out / "config.yaml").is_file():
         start_from_features(out, work / "default" / "features.h5", config)  # the default's
     start = time.perf_counter()
@@ -371,7 +376,7 @@ def main() -> None:
             kinds = how_matched(work / "default")
             for method, _ in disk:
                 # a variant's own schedule (its pass gate moves pairs out of the passes)
-                own = how_matched(work / method) if method.startswith("default_") else kinds
+                own = how_matched(work / method) if is_variant(method) else kinds
                 report = opposite_views(work / method / "database.db", gt, off, own)
                 sides.append(f"{scene} {method}: {report}")
         if ref_cost:
