@@ -34,11 +34,7 @@ if [ ! -f "$F" ]; then
 from groupmatch.training.train import export_weights; \
 export_weights(CoMatcher(mv_weights='$W', depth_confidence=$DEPTH), Path('$F'))" || exit 1
 fi
-step() { if [ -f "$E/$1.md" ]; then echo "$1 kept"; return 1; fi; echo "$1 start $(date)"; }
-finish() {  # finish STEP RC: the table goes in place only when the step worked
-  if [ "$2" = 0 ]; then mv "$E/$1.tmp" "$E/$1.md"; fi
-  echo "$1 rc=$2 $(date)"
-}
+. benchmarks/eval_steps.sh
 # the shipped default's runs the later steps compare with (a new out/ lacks them); LightGlue's
 # runs come from the sfm and strecha steps, which redo them beside the candidate
 if step base; then
