@@ -22,7 +22,7 @@ GATES=${GATES:-0.1 0.2}
 gated=()
 for X in $GATES; do gated+=("disk_comatcher_gate$X"); done
 tune() {  # tune NAME SCENE...: LightGlue and the default, the default gated, then the seeds
-  local name=$1; shift
+  local name=$1 X; shift
   if step "$name-base"; then
     $B/bench_reconstruct.py --scenes "$@" --methods disk+lightglue disk+comatcher \
       --work out/bench --json "$E/$name-base.json" > "$E/$name-base.tmp" 2> "$E/$name-base.err"
