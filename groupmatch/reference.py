@@ -474,7 +474,10 @@ default_colmap = {
     "camera_model": "SIMPLE_RADIAL",
     "camera_params": "",  # a prior "f,cx,cy,k" at the stored size, or empty
     "max_num_features": 8192,
-    "num_threads": -1,  # every core for the mapper (its models vary slightly with threads)
+    # one thread: a rebuilt reference is the same model. With every core COLMAP's mapper varies
+    # from run to run, and on statue-of-liberty's look-alike sides by much (largest model 103
+    # images in one build, 82 in another, from the same database)
+    "num_threads": 1,
     # feature kinds whose points are added, triangulated with the model's cameras held fixed
     # (add_triangulated): COLMAP's own points are too few on some scenes
     "triangulate": [],
