@@ -18,7 +18,7 @@ gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation 
 ``--target-cross`` / ``--no-target-cross`` the Target Cross blocks, ``--rematch-below N``
 matches pass pairs left with fewer than N matches again with LightGlue (``matcher.rematch_below``),
 ``--pass-min-overlap X`` leaves pairs the overlap estimate gives less than X out of the passes
-(``matcher.pass_min_overlap``).
+(``matcher.pass_min_overlap``, 0.1 by default; 0 puts every pair in passes).
 ``kangaroo-wide`` and ``milk-wide`` are wide-baseline subsets of the real validation sets,
 ``kangaroo-all`` and ``milk-all`` the whole sets (tuning data: dense captures, as a collection).
 """
@@ -263,7 +263,7 @@ def main() -> None:
     parser.add_argument(
         "--pass-min-overlap",
         type=float,
-        help="matcher.pass_min_overlap: pairs the overlap estimate gives less go to LightGlue",
+        help="matcher.pass_min_overlap (0.1; 0: off): pairs estimated lower go to LightGlue",
     )
     args = parser.parse_args()
 

@@ -1,7 +1,8 @@
 #!/bin/bash
-# The pass gate (matcher.pass_min_overlap) with the shipped file, resumable: first the tuning
-# split (the whole real validation sets, milk-all and kangaroo-all, as collections): LightGlue,
-# the default, and the default gated at each X of GATES (default "0.1 0.2"), then three
+# The pass gate (matcher.pass_min_overlap, 0.1 by default since 2026-12-24) with the shipped
+# file, resumable: first the tuning split (the whole real validation sets, milk-all and
+# kangaroo-all, as collections): LightGlue, the default, and the default with the gate at each
+# X of GATES (default "0 0.2"; 0: every pair in passes, the default until 2026-12-24), then three
 # verification and mapping seeds over all of them (all-seeds.md), then the same on the
 # wide-baseline subsets (milk-wide, kangaroo-wide: wide-seeds.md); X is chosen on those two.
 # Given the chosen X, then the reported scenes with it: fountain-P11 and Herz-Jesus-P8 (three
@@ -18,7 +19,7 @@ export PYTHONUNBUFFERED=1
 B=".venv/bin/python benchmarks"
 E=out/bench/eval_gate; mkdir -p "$E"
 . benchmarks/eval_steps.sh
-GATES=${GATES:-0.1 0.2}
+GATES=${GATES:-0 0.2}
 gated=()
 for X in $GATES; do gated+=("disk_comatcher_gate$X"); done
 tune() {  # tune NAME SCENE...: LightGlue and the default, the default gated, then the seeds

@@ -82,10 +82,12 @@ class MatcherConfig:
     # CoMatcher: a pair between groups joins a pass only where the overlap estimate gives it at
     # least this (either way); below, LightGlue matches it on its own (0: every pair the pairs
     # stage gives, retrieval's candidates included; schedule.make_schedule's pass_edges). Why:
-    # on statue-of-liberty nearly all pairs of opposite views are retrieval candidates the
-    # estimate puts under 0.1, and passes of 3-4 sources gave them about twice LightGlue's
-    # inliers (docs/benchmarks.md); not yet measured, so off
-    pass_min_overlap: float = 0.0
+    # passes of 3-4 sources strengthen false pairs between look-alike views the estimate puts
+    # low (statue-of-liberty's opposite sides, docs/benchmarks.md). Chosen on the tuning split
+    # (docs/pipeline.md, "Matching schedule"; three seeds): 0.1 against 0 gives milk-all 91.51
+    # against 75.19 AUC@5, kangaroo-all 81.73 against 81.12, the wide subsets -0.09 and -0.68,
+    # the Strecha scenes the same, at 1.08-1.11x LightGlue's matching time against 1.32-1.35x
+    pass_min_overlap: float = 0.1
 
 
 @dataclass

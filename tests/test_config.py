@@ -116,6 +116,8 @@ def test_every_setting_belongs_to_a_stage_or_changes_no_output():
     from groupmatch.stages import RESUMABLE_KEYS, STAGE_FILES, stage_settings
 
     config = Config().to_dict()  # CoMatcher: every stage takes part
+    # the pass settings off (the default gates the passes at 0.1)
+    config["matcher"] |= {"rematch_below": 0, "pass_min_overlap": 0.0}
     recorded = set()
     passes = {"rematch_below": 30, "pass_min_overlap": 0.1}
     rematching = {**config, "matcher": {**config["matcher"], **passes}}

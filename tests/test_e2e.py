@@ -7,6 +7,7 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
+from conftest import pair_estimates
 from scipy.stats import spearmanr
 
 from groupmatch.evaluate import model_covisibility
@@ -66,6 +67,10 @@ def assert_groupwise_ran(summary: dict, out, min_grouped: float = 0.7, min_pass_
         summary["intra_pairs"] + summary["pass_pairs"] + summary["pairwise_pairs"]
         == (summary["pairs"])
     )
+    # the default pass gate (matcher.pass_min_overlap 0.1): pairs the estimate puts lower are
+    # matched on their own
+    _, passed = pair_estimates(out)
+    assert len(passed) == summary["pass_pairs"] and min(passed.values()) >= 0.1, passed
 
 
 def test_fountain_sample_runs_groupwise(sample_fountain, tmp_path):

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+from conftest import pair_estimates
 
 import groupmatch
 from groupmatch.errors import GroupmatchError
@@ -143,21 +144,13 @@ def _timings(out):
 def test_pass_min_overlap_matches_the_pairs_under_it_pairwise(eight_images, tmp_path, one_thread):
     """matcher.pass_min_overlap: pass pairs that the overlap estimate gives less leave the
     passes for LightGlue on their own (matches.h5: no pass context); the groups' tracks stay."""
-    from groupmatch.io import names_to_pair, pair_contexts
+    from groupmatch.io import pair_contexts
 
     settings = {"features": {"type": "disk", "max_keypoints": 256}}
     out = tmp_path / "out"
-    before = groupmatch.reconstruct(eight_images, out, _config_of(settings), progress=False)
-    names = (out / "images.txt").read_text().split()
-    overlap = np.load(out / "overlap.npy")
-    estimate = {  # pair key (either order) -> the estimate's larger value
-        names_to_pair(a, b): max(overlap[i, j], overlap[j, i])
-        for i, a in enumerate(names)
-        for j, b in enumerate(names)
-    }
-    passed = {
-        k: estimate[k] for k, c in pair_contexts(out / "matches.h5").items() if c and "sources" in c
-    }
+    ungated = {**settings, "matcher": {"pass_min_overlap": 0.0}}  # the default is 0.1
+    before = groupmatch.reconstruct(eight_images, out, _config_of(ungated), progress=False)
+    estimate, passed = pair_estimates(out)
     values = sorted(set(passed.values()))
     assert len(passed) >= 4 and len(values) >= 2, passed
     threshold = float(values[len(values) // 2])  # some pass pairs under it, some above
