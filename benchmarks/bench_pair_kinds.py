@@ -24,13 +24,10 @@ import tempfile
 from pathlib import Path
 
 import h5py
-import numpy as np
 from bench_collections import how_matched
-from bench_match_threshold import remap
-from bench_sfm_seeds import scene_folder
+from bench_sfm_seeds import scene_folder, seed_metrics
 
 from groupmatch.colmap_db import verified_pairs
-from groupmatch.config import load_config
 from groupmatch.io import find_pair
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,10 +57,7 @@ def swapped_run(default: Path, lightglue: Path, pairs: list[tuple[str, str]], tm
 
 
 def mean_metrics(run: Path, scene: Path, seeds: list[int]) -> dict:
-    threshold = load_config(run / "config.yaml").matcher.filter_threshold
-    metrics = [remap(run, scene, threshold, seed)[1] for seed in seeds]
-    keys = ("registered", "num_points3D", "rot_err_median_deg", "auc5", "auc10")
-    mean = {k: float(np.mean([m[k] for m in metrics])) for k in keys}
+    mean, metrics = seed_metrics(run, scene, seeds)
     return {**mean, "auc5_per_seed": [m["auc5"] for m in metrics], "total": metrics[0]["total"]}
 
 

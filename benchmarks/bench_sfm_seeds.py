@@ -33,6 +33,14 @@ def scene_folder(work: Path, scene: str) -> Path:
     return scene_dirs(scene, work)[1].parent
 
 
+def seed_metrics(run: Path, scene: Path, seeds: list[int]) -> tuple[dict, list[dict]]:
+    """The run's matches (at its score threshold) verified and mapped with each seed: the means
+    of ``MEANS`` and each seed's metrics."""
+    threshold = load_config(run / "config.yaml").matcher.filter_threshold
+    metrics = [remap(run, scene, threshold, seed)[1] for seed in seeds]
+    return {k: float(np.mean([m[k] for m in metrics])) for k in MEANS}, metrics
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench")
@@ -57,12 +65,7 @@ def main() -> None:
                 print(f"| {scene} | {method} | (no finished run in {run}) |")
                 continue
             summary = json.loads((run / "summary.json").read_text())
-            threshold = load_config(run / "config.yaml").matcher.filter_threshold
-            metrics = [
-                remap(run, scene_folder(args.work, scene), threshold, seed)[1]
-                for seed in args.seeds
-            ]
-            mean = {k: float(np.mean([m[k] for m in metrics])) for k in MEANS}
+            mean, metrics = seed_metrics(run, scene_folder(args.work, scene), args.seeds)
             t = summary["timings"]
             matching = t.get("matching", 0) + t.get("connecting", 0)
             ms = 1000 * matching / max(summary["pairs"], 1)
