@@ -20,7 +20,8 @@ are stored at 1024 px at most). Methods (``--methods``):
 - ``ray``: the default once more from scratch with ``--executor ray`` (a local Ray instance):
   it must give the same model;
 - ``variant``: the default on the default's features (copied) with ``--weights FILE`` (a
-  multi-view file, e.g. a training candidate) and/or ``--pass-min-overlap X``, named
+  multi-view file, e.g. a training candidate) and/or ``--pass-min-overlap X`` /
+  ``--pass-max-overlap X``, named
   ``default_SUFFIX`` by ``--suffix`` (required), so candidates sit beside the shipped default;
 - ``default-global``, ``lightglue-global``: that run's database mapped again with
   ``--mapper global`` (GLOMAP), the mapping step alone.
@@ -96,8 +97,9 @@ def pipeline_config(scene: str, method: str, work: Path, args) -> object:
     if is_variant(method):  # the settings it was asked for
         if args.weights is not None:
             variant["weights"] = str(args.weights.resolve())
-        if args.pass_min_overlap is not None:
-            variant["pass_min_overlap"] = args.pass_min_overlap
+        for key in ("pass_min_overlap", "pass_max_overlap"):
+            if getattr(args, key) is not None:
+                variant[key] = getattr(args, key)
     return load_config(
         None,
         {
@@ -282,7 +284,7 @@ def how_matched(out: Path) -> dict[tuple[str, str], str]:
     (connecting's LightGlue), "pass of k" (a CoMatcher pass of k sources) or "pairwise"; its
     schedule rebuilt from groups.json and pairs.txt as the pipeline builds it."""
     names = (out / "images.txt").read_text().split()
-    config = load_config(out / "config.yaml")  # the run's own (matcher.pass_min_overlap)
+    config = load_config(out / "config.yaml")  # the run's own (matcher.pass_min/max_overlap)
     groups = stage_grouping(out, names, config)  # its groups.json, in the run's order
     schedule = matching_schedule(out, names, groups, read_pairs(out / "pairs.txt"), config)
     kinds = {p: "in a group" for pairs in schedule.intra.values() for p in pairs}
@@ -338,13 +340,14 @@ def main() -> None:
     parser.add_argument("--first", type=int, help="a smoke run on the first N photos only")
     parser.add_argument("--weights", type=Path, help="the variant's multi-view file")
     parser.add_argument("--pass-min-overlap", type=float, help="the variant's pass gate")
+    parser.add_argument("--pass-max-overlap", type=float, help="the variant's gate above")
     parser.add_argument("--suffix", help="the variant's name: default_SUFFIX")
     args = parser.parse_args()
     if "variant" in args.methods:
         if not args.suffix:
             parser.error("--methods variant needs --suffix NAME (its runs: default_NAME)")
-        if args.weights is None and args.pass_min_overlap is None:
-            parser.error("--methods variant needs --weights FILE or --pass-min-overlap X")
+        if args.weights is None and args.pass_min_overlap is None and args.pass_max_overlap is None:
+            parser.error("--methods variant needs --weights FILE or --pass-min/max-overlap X")
         if args.weights is not None and not args.weights.is_file():
             parser.error(f"--weights {args.weights}: no such file")
     rows, recalls, sides = [], [], []

@@ -10,6 +10,9 @@ the default's matches, of the default's with the pass pairs taken from LightGlue
 them, then only those the default verifies 5% fewer or 5% more inliers of than LightGlue), with
 the intra-group pairs taken from it, and of LightGlue's own, each verified and mapped with every
 seed (``bench_match_threshold.remap``, at each run's score threshold). Nothing is matched again.
+With ``--estimated-above T ...`` also the pass pairs to which the overlap estimate gives T or
+more (either way) are taken from LightGlue's, one row per T: what a gate above would do, short of
+the passes' other pairs losing those sources from their context.
 
     .venv/bin/python benchmarks/bench_pair_kinds.py --work out/bench --scenes kangaroo-all \\
         --default disk_comatcher --lightglue disk_lightglue --seeds 0 1 2
@@ -28,7 +31,8 @@ from bench_collections import how_matched
 from bench_sfm_seeds import scene_folder, seed_metrics
 
 from groupmatch.colmap_db import verified_pairs
-from groupmatch.io import find_pair
+from groupmatch.io import find_pair, names_to_pair
+from groupmatch.pipeline import read_overlap
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,6 +60,17 @@ def swapped_run(default: Path, lightglue: Path, pairs: list[tuple[str, str]], tm
     return run
 
 
+def pair_estimates(run: Path) -> dict[str, float]:
+    """Every pair's overlap estimate in ``run`` (the larger way), by ``names_to_pair`` key."""
+    names = (run / "images.txt").read_text().split()
+    overlap = read_overlap(run)
+    return {
+        names_to_pair(a, b): float(max(overlap[i, j], overlap[j, i]))
+        for i, a in enumerate(names)
+        for j, b in enumerate(names[i + 1 :], i + 1)
+    }
+
+
 def mean_metrics(run: Path, scene: Path, seeds: list[int]) -> dict:
     mean, metrics = seed_metrics(run, scene, seeds)
     return {**mean, "auc5_per_seed": [m["auc5"] for m in metrics], "total": metrics[0]["total"]}
@@ -68,6 +83,12 @@ def main() -> None:
     parser.add_argument("--default", default="disk_comatcher", help="the default's run folder")
     parser.add_argument("--lightglue", default="disk_lightglue", help="LightGlue's run folder")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--estimated-above", nargs="*", type=float, default=[], metavar="T")
+    parser.add_argument(
+        "--only-estimated",
+        action="store_true",
+        help="map only the two runs and the --estimated-above rows",
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     results = []
@@ -107,6 +128,12 @@ def main() -> None:
             (f"... only the {len(more)} it verifies 5%+ more inliers of", more),
             ("the default's, intra-group pairs from LightGlue", by_kind.get("in a group", [])),
         ]
+        if args.only_estimated:
+            swaps = []
+        estimate = pair_estimates(default) if args.estimated_above else {}
+        for t in args.estimated_above:
+            above = [p for p in passes if estimate[names_to_pair(*p)] >= t]
+            swaps.append((f"... only the {len(above)} estimated {t:g}+", above))
         with tempfile.TemporaryDirectory() as tmp:
             for k, (label, pairs) in enumerate(swaps):
                 if pairs:

@@ -18,7 +18,8 @@ gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation 
 ``--target-cross`` / ``--no-target-cross`` the Target Cross blocks, ``--rematch-below N``
 matches pass pairs left with fewer than N matches again with LightGlue (``matcher.rematch_below``),
 ``--pass-min-overlap X`` leaves pairs the overlap estimate gives less than X out of the passes
-(``matcher.pass_min_overlap``, 0.1 by default; 0 puts every pair in passes).
+(``matcher.pass_min_overlap``, 0.1 by default; 0 puts every pair in passes), and
+``--pass-max-overlap X`` those it gives more than X (``matcher.pass_max_overlap``, 1: off).
 ``kangaroo-wide`` and ``milk-wide`` are wide-baseline subsets of the real validation sets,
 ``kangaroo-all`` and ``milk-all`` the whole sets (tuning data: dense captures, as a collection).
 """
@@ -181,6 +182,7 @@ def run_groupmatch(
     target_cross: bool | None = None,
     rematch_below: int | None = None,
     pass_min_overlap: float | None = None,
+    pass_max_overlap: float | None = None,
 ) -> dict:
     features, matcher = method.split("+")
     matcher, _, score_norm = matcher.partition("@")
@@ -196,6 +198,7 @@ def run_groupmatch(
                 **({} if target_cross is None else {"target_cross": target_cross}),
                 **({} if rematch_below is None else {"rematch_below": rematch_below}),
                 **({} if pass_min_overlap is None else {"pass_min_overlap": pass_min_overlap}),
+                **({} if pass_max_overlap is None else {"pass_max_overlap": pass_max_overlap}),
             },
             "camera": {"model": model, "params": params},
             "grouping": {"score_norm": score_norm or "group"},
@@ -265,6 +268,11 @@ def main() -> None:
         type=float,
         help="matcher.pass_min_overlap (0.1; 0: off): pairs estimated lower go to LightGlue",
     )
+    parser.add_argument(
+        "--pass-max-overlap",
+        type=float,
+        help="matcher.pass_max_overlap (1: off): pairs estimated higher go to LightGlue",
+    )
     args = parser.parse_args()
 
     rows = []
@@ -303,6 +311,7 @@ def main() -> None:
                     args.target_cross,
                     args.rematch_below,
                     args.pass_min_overlap,
+                    args.pass_max_overlap,
                 )
                 features_of.setdefault(kind, out / "features.h5")
             wall = time.perf_counter() - start

@@ -1,27 +1,36 @@
 #!/bin/bash
-# The pass gate (matcher.pass_min_overlap, 0.1 by default since 2026-12-24) with the shipped
-# file, resumable: first the tuning split (the whole real validation sets, milk-all and
-# kangaroo-all, as collections): LightGlue, the default, and the default with the gate at each
-# X of GATES (default "0 0.2"; 0: every pair in passes, the default until 2026-12-24), then three
-# verification and mapping seeds over all of them (all-seeds.md), then the same on the
+# The pass gates with the shipped file, resumable. SIDE=min (the default): the gate below
+# (matcher.pass_min_overlap, 0.1 by default since 2026-12-24; each X of GATES, default "0 0.2";
+# 0: every pair in passes, the default until 2026-12-24; runs disk_comatcher_gateX, tables in
+# out/bench/eval_gate). SIDE=max: the gate above (matcher.pass_max_overlap, 1: off; GATES
+# default "0.4"; runs disk_comatcher_capX, tables in out/bench/eval_cap), with the default's
+# gate below. First the tuning split (the whole real validation sets, milk-all and
+# kangaroo-all, as collections): LightGlue, the default, and the default with each X, then
+# three verification and mapping seeds over all of them (all-seeds.md), then the same on the
 # wide-baseline subsets (milk-wide, kangaroo-wide: wide-seeds.md); X is chosen on those two.
 # Given the chosen X, then the reported scenes with it: fountain-P11 and Herz-Jesus-P8 (three
 # seeds) and statue-of-liberty (bench_collections.py, which needs its COLMAP reference,
-# benchmarks/build_real_reference.py). Tables in out/bench/eval_gate/STEP.md; a step whose table
-# exists is skipped (delete it to redo the step).
+# benchmarks/build_real_reference.py). A step whose table (STEP.md) exists is skipped (delete
+# it to redo the step).
 #
-#   bash benchmarks/eval_gate.sh        # tuning
-#   bash benchmarks/eval_gate.sh 0.1    # then the reported scenes with the chosen X
+#   bash benchmarks/eval_gate.sh              # tuning
+#   bash benchmarks/eval_gate.sh 0.1          # then the reported scenes with the chosen X
+#   SIDE=max bash benchmarks/eval_gate.sh     # the gate above
 set -u
 cd "$(dirname "$0")/.."
 CHOSEN=${1:-}
 export PYTHONUNBUFFERED=1
 B=".venv/bin/python benchmarks"
-E=out/bench/eval_gate; mkdir -p "$E"
+SIDE=${SIDE:-min}
+case $SIDE in
+  min) OPT=--pass-min-overlap TAG=gate E=out/bench/eval_gate GATES=${GATES:-0 0.2} ;;
+  max) OPT=--pass-max-overlap TAG=cap E=out/bench/eval_cap GATES=${GATES:-0.4} ;;
+  *) echo "SIDE must be min or max, got $SIDE" >&2; exit 2 ;;
+esac
+mkdir -p "$E"
 . benchmarks/eval_steps.sh
-GATES=${GATES:-0 0.2}
 gated=()
-for X in $GATES; do gated+=("disk_comatcher_gate$X"); done
+for X in $GATES; do gated+=("disk_comatcher_$TAG$X"); done
 tune() {  # tune NAME SCENE...: LightGlue and the default, the default gated, then the seeds
   local name=$1 X; shift
   if step "$name-base"; then
@@ -32,7 +41,7 @@ tune() {  # tune NAME SCENE...: LightGlue and the default, the default gated, th
   for X in $GATES; do
     if step "$name-$X"; then
       $B/bench_reconstruct.py --scenes "$@" --methods disk+comatcher --reuse-features \
-        --pass-min-overlap "$X" --suffix "gate$X" --work out/bench \
+        "$OPT" "$X" --suffix "$TAG$X" --work out/bench \
         --json "$E/$name-$X.json" > "$E/$name-$X.tmp" 2> "$E/$name-$X.err"
       finish "$name-$X" $?
     fi
@@ -50,7 +59,7 @@ tune wide milk-wide kangaroo-wide
 [ -n "$CHOSEN" ] || exit 0
 X=$CHOSEN
 GATES=$X
-gated=("disk_comatcher_gate$X")
+gated=("disk_comatcher_$TAG$X")
 tune strecha fountain-P11 Herz-Jesus-P8
 REF=out/real/statue-of-liberty/reference.h5  # the pseudo ground truth its AUC is against
 if [ ! -f "$REF" ]; then
@@ -60,7 +69,7 @@ if [ ! -f "$REF" ]; then
 fi
 if step "statue-$X"; then
   $B/bench_collections.py --scenes statue-of-liberty --methods default lightglue variant \
-    --pass-min-overlap "$X" --suffix "gate$X" --work out/bench_collections \
+    "$OPT" "$X" --suffix "$TAG$X" --work out/bench_collections \
     > "$E/statue-$X.tmp" 2> "$E/statue-$X.err"
   finish "statue-$X" $?
 fi

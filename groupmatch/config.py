@@ -88,6 +88,10 @@ class MatcherConfig:
     # against 75.19 AUC@5, kangaroo-all 81.73 against 81.12, the wide subsets -0.09 and -0.68,
     # the Strecha scenes the same, at 1.08-1.11x LightGlue's matching time against 1.32-1.35x
     pass_min_overlap: float = 0.1
+    # CoMatcher: a pair between groups that the overlap estimate gives more than this (the
+    # larger way) is matched by LightGlue on its own too: such easy pairs gain nothing from a
+    # pass's other sources and lose matches to them (1: off)
+    pass_max_overlap: float = 1.0
 
 
 @dataclass
@@ -237,6 +241,11 @@ def validate(config: Config, source: str) -> Config:
     )
     need(config.matcher.batch_size >= 1, "matcher.batch_size", "at least 1")
     need(0 <= config.matcher.pass_min_overlap <= 1, "matcher.pass_min_overlap", "in [0, 1]")
+    need(
+        config.matcher.pass_min_overlap < config.matcher.pass_max_overlap <= 1,
+        "matcher.pass_max_overlap",
+        f"above matcher.pass_min_overlap ({config.matcher.pass_min_overlap:g}) and at most 1",
+    )
     need(0 <= config.matcher.filter_threshold < 1, "matcher.filter_threshold", "in [0, 1)")
     ratio = config.matcher.ratio_test
     need(ratio is None or 0 < ratio <= 1, "matcher.ratio_test", "in (0, 1] (or null)")

@@ -395,14 +395,15 @@ def matching_schedule(
     config: Config,
 ):
     """The matching schedule of a groupwise run (``schedule.make_schedule`` over image
-    indices); with ``matcher.pass_min_overlap`` only the pairs the overlap estimate gives that
-    much join passes."""
+    indices); with ``matcher.pass_min_overlap`` / ``pass_max_overlap`` only the pairs the
+    overlap estimate gives that much / at most that much join passes."""
     from .schedule import covisible_edges, make_schedule
 
     index = {n: i for i, n in enumerate(names)}
     edges = [(index[a], index[b]) for a, b in pairs]
-    threshold = config.matcher.pass_min_overlap
-    in_passes = covisible_edges(edges, read_overlap(out_dir), threshold) if threshold else None
+    low, high = config.matcher.pass_min_overlap, config.matcher.pass_max_overlap
+    gated = low > 0 or high < 1
+    in_passes = covisible_edges(edges, read_overlap(out_dir), low, high) if gated else None
     return make_schedule([[index[n] for n in g] for g in groups], edges, in_passes)
 
 

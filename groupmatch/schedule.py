@@ -11,9 +11,10 @@ Given the groups and the co-visible pairs (edges of the overlap graph):
   cannot see the target, so their attention over it is noise that the multi-view correlation
   would spread to their track mates, and each source costs a forward pass of its own.
 - A pass left with one source is a plain pairwise LightGlue match.
-- Optionally (``pass_edges``, the pipeline's ``matcher.pass_min_overlap``) only some pairs
-  between groups may be in a pass, e.g. those the overlap estimate sees as co-visible; the
-  others (retrieval's candidates that may be look-alikes) are matched pairwise.
+- Optionally (``pass_edges``, the pipeline's ``matcher.pass_min_overlap`` and
+  ``pass_max_overlap``) only some pairs between groups may be in a pass, e.g. those the overlap
+  estimate sees as co-visible but not as easy; the others (retrieval's candidates that may be
+  look-alikes, and pairs LightGlue alone matches well) are matched pairwise.
 """
 
 from __future__ import annotations
@@ -101,11 +102,16 @@ def make_schedule(
 
 
 def covisible_edges(
-    edges: Iterable[tuple[int, int]], overlap: np.ndarray, min_overlap: float
+    edges: Iterable[tuple[int, int]],
+    overlap: np.ndarray,
+    min_overlap: float,
+    max_overlap: float = 1.0,
 ) -> list[tuple[int, int]]:
-    """The edges to which the overlap estimate (n x n) gives at least ``min_overlap`` either
-    way."""
-    return [(i, j) for i, j in edges if max(overlap[i, j], overlap[j, i]) >= min_overlap]
+    """The edges to which the overlap estimate (n x n) gives at least ``min_overlap`` and at
+    most ``max_overlap``, the larger way."""
+    return [
+        (i, j) for i, j in edges if min_overlap <= max(overlap[i, j], overlap[j, i]) <= max_overlap
+    ]
 
 
 def schedule_stats(schedule: Schedule) -> dict:

@@ -41,8 +41,8 @@ STAGE_FILES = {
 DERIVED_FILES = {"report.html", "report"}
 # settings no stage depends on (image_list: the image names themselves are kept in state.json)
 RESUMABLE_KEYS = {"device", "executor.type", "executor.address", "executor.num_cpus", "image_list"}
-# matcher settings of the passes alone (the matching stage's, not connecting's)
-PASS_SETTINGS = ("rematch_below", "pass_min_overlap")
+# matcher settings of the passes alone (the matching stage's, not connecting's), with their off
+PASS_SETTINGS = {"rematch_below": 0, "pass_min_overlap": 0.0, "pass_max_overlap": 1.0}
 # where the pipeline's grouping reads its input (``groupmatch group`` records its own paths)
 PIPELINE_GROUPING_SOURCE = {"overlap": "overlap.npy", "names": "images.txt", "symmetrize": None}
 
@@ -109,8 +109,8 @@ def stage_settings(config: dict, images: list[str] | None = None) -> dict[str, d
     # rematching and the pass gate follow the passes: the intra-group pairs do not depend on them
     connecting["matcher"] = {k: v for k, v in config["matcher"].items() if k not in PASS_SETTINGS}
     matcher = dict(config["matcher"])
-    for key in PASS_SETTINGS:  # off: recorded as the runs before the options were
-        if not matcher.get(key):
+    for key, off in PASS_SETTINGS.items():  # off: recorded as the runs before the options were
+        if matcher.get(key, off) == off:
             matcher.pop(key, None)
     weights = comatcher_weights(matcher["weights"]) if comatcher else matcher["weights"]
     if weights is not None:  # the file's content: a retrained file is matched again

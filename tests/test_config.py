@@ -117,9 +117,9 @@ def test_every_setting_belongs_to_a_stage_or_changes_no_output():
 
     config = Config().to_dict()  # CoMatcher: every stage takes part
     # the pass settings off (the default gates the passes at 0.1)
-    config["matcher"] |= {"rematch_below": 0, "pass_min_overlap": 0.0}
+    config["matcher"] |= {"rematch_below": 0, "pass_min_overlap": 0.0, "pass_max_overlap": 1.0}
     recorded = set()
-    passes = {"rematch_below": 30, "pass_min_overlap": 0.1}
+    passes = {"rematch_below": 30, "pass_min_overlap": 0.1, "pass_max_overlap": 0.5}
     rematching = {**config, "matcher": {**config["matcher"], **passes}}
     for variant in (config, rematching):  # the pass settings are recorded when they are on
         for mode in ("retrieval", "sequential"):  # pairs.window and loop_candidates: sequential's

@@ -141,9 +141,10 @@ def _timings(out):
     return json.loads((out / "summary.json").read_text())["timings"]
 
 
-def test_pass_min_overlap_matches_the_pairs_under_it_pairwise(eight_images, tmp_path, one_thread):
-    """matcher.pass_min_overlap: pass pairs that the overlap estimate gives less leave the
-    passes for LightGlue on their own (matches.h5: no pass context); the groups' tracks stay."""
+def test_pass_gates_match_the_pairs_outside_them_pairwise(eight_images, tmp_path, one_thread):
+    """matcher.pass_min_overlap / pass_max_overlap: pass pairs that the overlap estimate gives
+    less / more leave the passes for LightGlue on their own (matches.h5: no pass context); the
+    groups' tracks stay."""
     from groupmatch.io import pair_contexts
 
     settings = {"features": {"type": "disk", "max_keypoints": 256}}
@@ -172,10 +173,27 @@ def test_pass_min_overlap_matches_the_pairs_under_it_pairwise(eight_images, tmp_
     assert after["intra_pairs"] == before["intra_pairs"] and after["pairs"] == before["pairs"]
     assert after["pairwise_pairs"] == before["pairs"] - before["intra_pairs"] - len(now_passed)
     assert after["registered"] == 8
+    # matcher.pass_max_overlap: those it gives more than the threshold leave the passes instead
+    capped = {**settings, "matcher": {"pass_min_overlap": 0.0, "pass_max_overlap": threshold}}
+    third = groupmatch.reconstruct(eight_images, out, _config_of(capped), progress=False)
+    changed = "matcher.pass_max_overlap, matcher.pass_min_overlap"
+    assert f"settings changed ({changed}): redoing {redone}\n" in _log(out)
+    contexts = pair_contexts(out / "matches.h5")
+    now_passed = {k for k, c in contexts.items() if c and "sources" in c}
+    easy = {k for k, v in passed.items() if v > threshold}
+    assert easy and now_passed and all(estimate[k] <= threshold for k in now_passed)
+    flipped = {"/".join(k.split("/")[::-1]): c for k, c in contexts.items()}
+    assert all({**flipped, **contexts}.get(k, "absent") is None for k in easy)
+    assert third["pass_pairs"] == len(now_passed) <= before["pass_pairs"] - len(easy)
+    assert third["registered"] == 8
     bad = {**settings, "matcher": {"pass_min_overlap": 1.5}}
     with pytest.raises(
         GroupmatchError, match=r"matcher.pass_min_overlap must be in \[0, 1\], got 1.5"
     ):
+        groupmatch.reconstruct(eight_images, out, _config_of(bad), progress=False)
+    bad = {**settings, "matcher": {"pass_max_overlap": 0.05}}  # under the default 0.1
+    message = r"matcher.pass_max_overlap must be above matcher.pass_min_overlap \(0.1\) and at"
+    with pytest.raises(GroupmatchError, match=message + r" most 1, got 0.05"):
         groupmatch.reconstruct(eight_images, out, _config_of(bad), progress=False)
 
 

@@ -107,3 +107,7 @@ def test_covisible_edges_keep_the_pairs_the_estimate_gives_enough_either_way():
     assert covisible_edges(edges, overlap, 0.1) == [(0, 1), (1, 2), (2, 1)]
     assert covisible_edges(edges, overlap, 0.2) == [(0, 1)]
     assert covisible_edges(edges, overlap, 0.0) == edges
+    # and at most max_overlap: (0, 1)'s 0.3 is over 0.25
+    assert covisible_edges(edges, overlap, 0.1, 0.25) == [(1, 2), (2, 1)]
+    assert covisible_edges(edges, overlap, 0.0, 0.3) == edges
+    assert covisible_edges(edges, overlap, 0.0, 0.05) == [(0, 2)]
