@@ -3,8 +3,9 @@
 # (matcher.pass_min_overlap, 0.1 by default since 2026-12-24; each X of GATES, default "0 0.2";
 # 0: every pair in passes, the default until 2026-12-24; runs disk_comatcher_gateX, tables in
 # out/bench/eval_gate). SIDE=max: the gate above (matcher.pass_max_overlap, 1: off; GATES
-# default "0.4"; runs disk_comatcher_capX, tables in out/bench/eval_cap), with the default's
-# gate below. First the tuning split (the whole real validation sets, milk-all and
+# default "0.4"; runs disk_comatcher_capX, tables in out/bench/eval_cap); the other gate stays
+# at its default (both are on by default since 2026-12-24: 0.1 and 0.4, so "the default" of a
+# run made since is both gates). First the tuning split (the whole real validation sets, milk-all and
 # kangaroo-all, as collections): LightGlue, the default, and the default with each X, then
 # three verification and mapping seeds over all of them (all-seeds.md), then the same on the
 # wide-baseline subsets (milk-wide, kangaroo-wide: wide-seeds.md); X is chosen on those two.

@@ -19,6 +19,7 @@ matcher:
   filter_threshold: 0.1
   weights: null  # CoMatcher: the trained file that ships (docs/MODEL_CARD.md); untrained: zero gates
   pass_min_overlap: 0.1  # pairs the overlap estimate puts lower are matched by LightGlue alone
+  pass_max_overlap: 0.4  # ... and those it puts higher: passes take the hard pairs between
 connecting:
   min_track_score: 0.5  # verified matches scoring less do not join intra-group tracks
 verification:

@@ -67,10 +67,11 @@ def assert_groupwise_ran(summary: dict, out, min_grouped: float = 0.7, min_pass_
         summary["intra_pairs"] + summary["pass_pairs"] + summary["pairwise_pairs"]
         == (summary["pairs"])
     )
-    # the default pass gate (matcher.pass_min_overlap 0.1): pairs the estimate puts lower are
-    # matched on their own
+    # the default pass gates (matcher.pass_min_overlap 0.1, pass_max_overlap 0.4): pairs the
+    # estimate puts lower or higher are matched on their own
     _, passed = pair_estimates(out)
-    assert len(passed) == summary["pass_pairs"] and min(passed.values()) >= 0.1, passed
+    assert len(passed) == summary["pass_pairs"], passed
+    assert min(passed.values()) >= 0.1 and max(passed.values()) <= 0.4, passed
 
 
 def test_fountain_sample_runs_groupwise(sample_fountain, tmp_path):
@@ -246,7 +247,8 @@ def test_video_frames_with_sequential_pairs(tmp_path):
     assert len(closing) >= 2 and closing <= pairs  # the loop closes
     assert len(pairs) <= 10 * n  # the window and a few candidates a frame, not every pair
     summary = json.loads((out / "summary.json").read_text())
-    assert_groupwise_ran(summary, out)
+    # most of the window's neighbours are estimated over 0.4: LightGlue's alone (28% in passes)
+    assert_groupwise_ran(summary, out, min_pass_share=0.2)
     for group in json.loads((out / "groups.json").read_text())["groups"]:
         frames = sorted(names.index(m) for m in group)
         span = min(frames[-1] - frames[0], n - (frames[-1] - frames[0]))

@@ -149,14 +149,15 @@ def test_pass_gates_match_the_pairs_outside_them_pairwise(eight_images, tmp_path
 
     settings = {"features": {"type": "disk", "max_keypoints": 256}}
     out = tmp_path / "out"
-    ungated = {**settings, "matcher": {"pass_min_overlap": 0.0}}  # the default is 0.1
+    off = {"pass_min_overlap": 0.0, "pass_max_overlap": 1.0}  # the defaults: 0.1 and 0.4
+    ungated = {**settings, "matcher": off}
     before = groupmatch.reconstruct(eight_images, out, _config_of(ungated), progress=False)
     estimate, passed = pair_estimates(out)
     values = sorted(set(passed.values()))
     assert len(passed) >= 4 and len(values) >= 2, passed
     threshold = float(values[len(values) // 2])  # some pass pairs under it, some above
     stamps = _stamps(out)
-    gated = {**settings, "matcher": {"pass_min_overlap": threshold}}
+    gated = {**settings, "matcher": {**off, "pass_min_overlap": threshold}}
     after = groupmatch.reconstruct(eight_images, out, _config_of(gated), progress=False)
     # matching's matches.h5 holds connecting's pairs too, so both are redone; the same tracks
     redone = "connecting, matching, verification, mapping"
@@ -174,7 +175,7 @@ def test_pass_gates_match_the_pairs_outside_them_pairwise(eight_images, tmp_path
     assert after["pairwise_pairs"] == before["pairs"] - before["intra_pairs"] - len(now_passed)
     assert after["registered"] == 8
     # matcher.pass_max_overlap: those it gives more than the threshold leave the passes instead
-    capped = {**settings, "matcher": {"pass_min_overlap": 0.0, "pass_max_overlap": threshold}}
+    capped = {**settings, "matcher": {**off, "pass_max_overlap": threshold}}
     third = groupmatch.reconstruct(eight_images, out, _config_of(capped), progress=False)
     changed = "matcher.pass_max_overlap, matcher.pass_min_overlap"
     assert f"settings changed ({changed}): redoing {redone}\n" in _log(out)
