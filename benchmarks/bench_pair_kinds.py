@@ -32,7 +32,7 @@ from bench_sfm_seeds import scene_folder, seed_metrics
 
 from groupmatch.colmap_db import verified_pairs
 from groupmatch.io import find_pair, names_to_pair
-from groupmatch.pipeline import read_overlap
+from groupmatch.pipeline import pair_estimates
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,17 +58,6 @@ def swapped_run(default: Path, lightglue: Path, pairs: list[tuple[str, str]], tm
             key, _ = find_pair(src, a, b)
             src.copy(src[key], out, name=key)  # its own order: readers take either
     return run
-
-
-def pair_estimates(run: Path) -> dict[str, float]:
-    """Every pair's overlap estimate in ``run`` (the larger way), by ``names_to_pair`` key."""
-    names = (run / "images.txt").read_text().split()
-    overlap = read_overlap(run)
-    return {
-        names_to_pair(a, b): float(max(overlap[i, j], overlap[j, i]))
-        for i, a in enumerate(names)
-        for j, b in enumerate(names[i + 1 :], i + 1)
-    }
 
 
 def mean_metrics(run: Path, scene: Path, seeds: list[int]) -> dict:

@@ -44,6 +44,7 @@ from .io import (
     LOCK,
     atomic_write,
     list_feature_names,
+    names_to_pair,
     output_lock,
     read_pairs,
     remove_outputs,
@@ -385,6 +386,18 @@ def stage_grouping(out_dir: Path, names: list[str], config: Config) -> list[list
 def read_overlap(out_dir: Path) -> np.ndarray:
     """The overlap stage's co-visibility estimate (n x n, in ``images.txt``'s order)."""
     return np.load(out_dir / "overlap.npy", allow_pickle=False)
+
+
+def pair_estimates(out_dir: Path) -> dict[str, float]:
+    """Every pair's overlap estimate, the larger way (what the pass gates compare), under both
+    ``names_to_pair`` keys."""
+    names = (out_dir / "images.txt").read_text().split()
+    overlap = read_overlap(out_dir)
+    return {
+        names_to_pair(a, b): float(max(overlap[i, j], overlap[j, i]))
+        for i, a in enumerate(names)
+        for j, b in enumerate(names)
+    }
 
 
 def matching_schedule(

@@ -35,17 +35,10 @@ def pair_estimates(out: Path) -> tuple[dict[str, float], dict[str, float]]:
     """Of a groupwise run in ``out``: every pair's overlap estimate (the larger way, under both
     ``names_to_pair`` keys), and the pairs its CoMatcher passes matched (matches.h5 contexts)
     with theirs."""
-    import numpy as np
+    from groupmatch.io import pair_contexts
+    from groupmatch.pipeline import pair_estimates as estimates
 
-    from groupmatch.io import names_to_pair, pair_contexts
-
-    names = (out / "images.txt").read_text().split()
-    overlap = np.load(out / "overlap.npy")
-    estimate = {
-        names_to_pair(a, b): float(max(overlap[i, j], overlap[j, i]))
-        for i, a in enumerate(names)
-        for j, b in enumerate(names)
-    }
+    estimate = estimates(out)
     contexts = pair_contexts(out / "matches.h5")
     passed = {k: estimate[k] for k, c in contexts.items() if c and "sources" in c}
     return estimate, passed
