@@ -42,14 +42,21 @@ def kind_of(kind: str) -> str:
     return "pass" if kind.startswith("pass") else kind
 
 
+def run_copy(run: Path, tmp: Path) -> Path:
+    """``tmp/run``: what remapping reads of ``run``, linked, with a copy of its matches.h5 to
+    change."""
+    out = tmp / "run"
+    out.mkdir()
+    for name in ("config.yaml", "images.txt", "features.h5"):
+        (out / name).symlink_to((run / name).resolve())
+    shutil.copyfile(run / "matches.h5", out / "matches.h5")
+    return out
+
+
 def swapped_run(default: Path, lightglue: Path, pairs: list[tuple[str, str]], tmp: Path) -> Path:
     """A run folder in ``tmp`` that is ``default`` with the matches of ``pairs`` replaced by
     ``lightglue``'s (stored as LightGlue stored them)."""
-    run = tmp / "run"
-    run.mkdir()
-    for name in ("config.yaml", "images.txt", "features.h5"):
-        (run / name).symlink_to((default / name).resolve())
-    shutil.copyfile(default / "matches.h5", run / "matches.h5")
+    run = run_copy(default, tmp)
     with h5py.File(run / "matches.h5", "a") as out, h5py.File(lightglue / "matches.h5") as src:
         for a, b in pairs:
             found = find_pair(out, a, b)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -23,7 +22,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
-from bench_sfm_seeds import scene_folder, seed_metrics
+from bench_pair_kinds import mean_metrics, run_copy
+from bench_sfm_seeds import scene_folder
 
 from groupmatch.config import load_config, save_config
 from groupmatch.io import pair_contexts, read_features, write_matches
@@ -43,14 +43,11 @@ def run_passes(run: Path) -> list[dict]:
 def rethresholded_run(run: Path, threshold: float, tmp: Path) -> tuple[Path, int]:
     """A run folder in ``tmp``: ``run`` with every pass matched again at ``threshold``; and
     the number of pass matches it holds."""
-    out = tmp / "run"
-    out.mkdir()
-    for name in ("images.txt", "features.h5"):
-        (out / name).symlink_to((run / name).resolve())
+    out = run_copy(run, tmp)
     config = load_config(run / "config.yaml")
     config = replace(config, matcher=replace(config.matcher, filter_threshold=threshold))
+    (out / "config.yaml").unlink()
     save_config(config, out / "config.yaml")  # remap keeps the matches scoring this much
-    shutil.copyfile(run / "matches.h5", out / "matches.h5")
     model = make_comatcher(config)
     groups = {tuple(m): k for k, m in track_group_members(run / "tracks.h5").items()}
     features = run / "features.h5"
@@ -103,21 +100,20 @@ def main() -> None:
         folder = scene_folder(args.work, scene)
         own = load_config(run / "config.yaml").matcher.filter_threshold
         rows = [(f"{own:g} (the run's)", run, pass_matches(run))]
+        passes = len(run_passes(run))
         with tempfile.TemporaryDirectory() as tmp:
             for k, t in enumerate(args.thresholds):
                 sub = Path(tmp) / str(k)
                 sub.mkdir()
                 rows.append((f"{t:g}", *rethresholded_run(run, t, sub)))
             for label, folder_run, matches in rows:
-                mean, metrics = seed_metrics(folder_run, folder, args.seeds)
-                row = {"scene": scene, "threshold": label, "pass_matches": matches, **mean}
-                results.append(row)
-                per_seed = " ".join(f"{m['auc5']:.2f}" for m in metrics)
+                m = mean_metrics(folder_run, folder, args.seeds)
+                results.append({"scene": scene, "threshold": label, "pass_matches": matches, **m})
                 print(
-                    f"| {scene} | {label} | {len(run_passes(run))} | {matches} "
-                    f"| {mean['registered']:.1f}/{metrics[0]['total']} "
-                    f"| {mean['num_points3D']:.0f} | {mean['auc5']:.2f} | {mean['auc10']:.2f} "
-                    f"| {per_seed} |",
+                    f"| {scene} | {label} | {passes} | {matches} "
+                    f"| {m['registered']:.1f}/{m['total']} "
+                    f"| {m['num_points3D']:.0f} | {m['auc5']:.2f} | {m['auc10']:.2f} "
+                    f"| {' '.join(f'{v:.2f}' for v in m['auc5_per_seed'])} |",
                     flush=True,
                 )
     if args.json:

@@ -141,12 +141,19 @@ def _timings(out):
     return json.loads((out / "summary.json").read_text())["timings"]
 
 
+def _matched_alone(out, keys) -> bool:
+    """Every pair of ``keys`` (either order) is in matches.h5 with no context: on its own."""
+    from groupmatch.io import pair_contexts
+
+    contexts = pair_contexts(out / "matches.h5")
+    flipped = {"/".join(k.split("/")[::-1]): c for k, c in contexts.items()}
+    return all({**flipped, **contexts}.get(k, "absent") is None for k in keys)
+
+
 def test_pass_gates_match_the_pairs_outside_them_pairwise(eight_images, tmp_path, one_thread):
     """matcher.pass_min_overlap / pass_max_overlap: pass pairs that the overlap estimate gives
     less / more leave the passes for LightGlue on their own (matches.h5: no pass context); the
     groups' tracks stay."""
-    from groupmatch.io import pair_contexts
-
     settings = {"features": {"type": "disk", "max_keypoints": 256}}
     out = tmp_path / "out"
     off = {"pass_min_overlap": 0.0, "pass_max_overlap": 1.0}  # the defaults: 0.1 and 0.4
@@ -163,12 +170,10 @@ def test_pass_gates_match_the_pairs_outside_them_pairwise(eight_images, tmp_path
     redone = "connecting, matching, verification, mapping"
     assert f"settings changed (matcher.pass_min_overlap): redoing {redone}\n" in _log(out)
     assert _stamps(out)["tracks.h5"][0] == stamps["tracks.h5"][0]
-    contexts = pair_contexts(out / "matches.h5")
-    now_passed = {k for k, c in contexts.items() if c and "sources" in c}
+    now_passed = pair_estimates(out)[1]
     left = {k for k, v in passed.items() if v < threshold}
     assert left and all(estimate[k] >= threshold for k in now_passed)
-    flipped = {"/".join(k.split("/")[::-1]): c for k, c in contexts.items()}
-    assert all({**flipped, **contexts}.get(k, "absent") is None for k in left)  # on their own
+    assert _matched_alone(out, left)
     # others may leave too: a pass left with one source is a pairwise match
     assert after["pass_pairs"] == len(now_passed) <= before["pass_pairs"] - len(left)
     assert after["intra_pairs"] == before["intra_pairs"] and after["pairs"] == before["pairs"]
@@ -179,12 +184,10 @@ def test_pass_gates_match_the_pairs_outside_them_pairwise(eight_images, tmp_path
     third = groupmatch.reconstruct(eight_images, out, _config_of(capped), progress=False)
     changed = "matcher.pass_max_overlap, matcher.pass_min_overlap"
     assert f"settings changed ({changed}): redoing {redone}\n" in _log(out)
-    contexts = pair_contexts(out / "matches.h5")
-    now_passed = {k for k, c in contexts.items() if c and "sources" in c}
+    now_passed = pair_estimates(out)[1]
     easy = {k for k, v in passed.items() if v > threshold}
     assert easy and now_passed and all(estimate[k] <= threshold for k in now_passed)
-    flipped = {"/".join(k.split("/")[::-1]): c for k, c in contexts.items()}
-    assert all({**flipped, **contexts}.get(k, "absent") is None for k in easy)
+    assert _matched_alone(out, easy)
     assert third["pass_pairs"] == len(now_passed) <= before["pass_pairs"] - len(easy)
     assert third["registered"] == 8
     bad = {**settings, "matcher": {"pass_min_overlap": 1.5}}
