@@ -1,14 +1,21 @@
-"""The score threshold of the CoMatcher passes alone: a finished groupwise run's passes matched
-again at each threshold, the rest of its matches kept, verified and mapped with each seed.
+"""The CoMatcher passes' own settings alone: a finished groupwise run's passes matched again
+with each score threshold or matcher variant, the rest of its matches kept, verified and mapped
+with each seed.
 
 The passes are the run's own (``matches.h5`` records each pass pair's group, sources and
-target), so a row is what a run whose passes used that ``filter_threshold`` would give, its
-pairwise and intra-group pairs (LightGlue at the run's threshold) unchanged. Why: version 3's
-passes give 1-4% fewer matches than LightGlue at the same 0.1 on pairs that need no help
+target), so a row is what a run whose passes used that ``filter_threshold`` (or
+``target_cross``, ``correlation``) would give, its pairwise and intra-group pairs (LightGlue at
+the run's threshold) unchanged: grouping and tracks do not depend on the passes. Why: version
+3's passes give 1-4% fewer matches than LightGlue at the same 0.1 on pairs that need no help
 (Herz-Jesus-P8, kangaroo-all), as if its scores were a little lower throughout.
 
     .venv/bin/python benchmarks/bench_pass_threshold.py --work out/bench \\
         --scenes kangaroo-all milk-all --run disk_comatcher --thresholds 0.05 0.07 --seeds 0 1 2
+    .venv/bin/python benchmarks/bench_pass_threshold.py ... --thresholds \\
+        --variants '{"target_cross": false}'
+
+A variant's keys are ``MatcherConfig`` fields or, else, ``CoMatcher`` options (an ablation such
+as ``{"depth_confidence": -1}``); ``--matches-only`` counts the pass matches without mapping.
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import h5py
@@ -25,7 +32,7 @@ import torch
 from bench_pair_kinds import mean_metrics, run_copy
 from bench_sfm_seeds import scene_folder
 
-from groupmatch.config import load_config, save_config
+from groupmatch.config import MatcherConfig, load_config, save_config
 from groupmatch.io import pair_contexts, read_features, write_matches
 from groupmatch.models.comatcher import match_group_matches0
 from groupmatch.pipeline import make_comatcher
@@ -40,15 +47,18 @@ def run_passes(run: Path) -> list[dict]:
     return [json.loads(c) | {"context": c} for c in sorted(contexts)]
 
 
-def rethresholded_run(run: Path, threshold: float, tmp: Path) -> tuple[Path, int]:
-    """A run folder in ``tmp``: ``run`` with every pass matched again at ``threshold``; and
-    the number of pass matches it holds."""
+def rematched_run(run: Path, variant: dict, tmp: Path) -> tuple[Path, int]:
+    """A run folder in ``tmp``: ``run`` with every pass matched again with ``variant``
+    (``MatcherConfig`` fields, the other keys ``CoMatcher`` options); and the number of pass
+    matches it holds."""
     out = run_copy(run, tmp)
     config = load_config(run / "config.yaml")
-    config = replace(config, matcher=replace(config.matcher, filter_threshold=threshold))
+    settings = {f.name for f in fields(MatcherConfig)}
+    matcher = {k: v for k, v in variant.items() if k in settings}
+    config = replace(config, matcher=replace(config.matcher, **matcher))
     (out / "config.yaml").unlink()
-    save_config(config, out / "config.yaml")  # remap keeps the matches scoring this much
-    model = make_comatcher(config)
+    save_config(config, out / "config.yaml")  # remap keeps the matches scoring filter_threshold
+    model = make_comatcher(config, **{k: v for k, v in variant.items() if k not in settings})
     groups = {tuple(m): k for k, m in track_group_members(run / "tracks.h5").items()}
     features = run / "features.h5"
     kept = 0
@@ -84,14 +94,21 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench")
     parser.add_argument("--scenes", nargs="+", default=["kangaroo-all", "milk-all"])
     parser.add_argument("--run", default="disk_comatcher", help="the groupwise run's folder")
-    parser.add_argument("--thresholds", nargs="+", type=float, default=[0.05, 0.07])
+    parser.add_argument("--thresholds", nargs="*", type=float, default=[0.05, 0.07])
+    parser.add_argument(
+        "--variants", nargs="*", type=json.loads, default=[],
+        help='matcher settings (JSON) for the passes, e.g. \'{"target_cross": false}\'',
+    )  # fmt: skip
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument(
+        "--matches-only", action="store_true", help="count the pass matches, map nothing"
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     torch.set_grad_enabled(False)
     results = []
-    print("| scene | pass threshold | passes | pass matches | registered | points | AUC@5 | AUC@10 "
-          "| AUC@5 per seed |")  # fmt: skip
+    print("| scene | passes matched with | passes | pass matches | registered | points | AUC@5 "
+          "| AUC@10 | AUC@5 per seed |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|")
     for scene in args.scenes:
         run = args.work / "runs" / scene / args.run
@@ -100,15 +117,21 @@ def main() -> None:
         folder = scene_folder(args.work, scene)
         own = load_config(run / "config.yaml").matcher.filter_threshold
         rows = [(f"{own:g} (the run's)", run, pass_matches(run))]
+        variants = [({"filter_threshold": t}, f"{t:g}") for t in args.thresholds]
+        variants += [(v, json.dumps(v)) for v in args.variants]
         passes = len(run_passes(run))
         with tempfile.TemporaryDirectory() as tmp:
-            for k, t in enumerate(args.thresholds):
+            for k, (variant, label) in enumerate(variants):
                 sub = Path(tmp) / str(k)
                 sub.mkdir()
-                rows.append((f"{t:g}", *rethresholded_run(run, t, sub)))
+                rows.append((label, *rematched_run(run, variant, sub)))
             for label, folder_run, matches in rows:
+                if args.matches_only:
+                    results.append({"scene": scene, "passes": label, "pass_matches": matches})
+                    print(f"| {scene} | {label} | {passes} | {matches} | | | | | |", flush=True)
+                    continue
                 m = mean_metrics(folder_run, folder, args.seeds)
-                results.append({"scene": scene, "threshold": label, "pass_matches": matches, **m})
+                results.append({"scene": scene, "passes": label, "pass_matches": matches, **m})
                 print(
                     f"| {scene} | {label} | {passes} | {matches} "
                     f"| {m['registered']:.1f}/{m['total']} "

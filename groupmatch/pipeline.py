@@ -439,10 +439,11 @@ def matched_by(summary: dict) -> str:
     )
 
 
-def make_comatcher(config: Config):
+def make_comatcher(config: Config, **conf):
     """CoMatcher with the multi-view modules of ``matcher.weights``: by default the trained file
     that ships (``groupmatch/weights/comatcher_disk.pt``, docs/MODEL_CARD.md); ``"untrained"``
-    for zero gates (LightGlue's trunk with CoMatcher's multi-view correlation)."""
+    for zero gates (LightGlue's trunk with CoMatcher's multi-view correlation). ``conf``: more
+    ``CoMatcher`` options (benchmarks' ablations)."""
     from .models.comatcher import load_comatcher
     from .models.weights import select_device, shipped_weight_path
 
@@ -454,6 +455,7 @@ def make_comatcher(config: Config):
         filter_threshold=config.matcher.filter_threshold,
         correlation=config.matcher.correlation,
         target_cross=config.matcher.target_cross,
+        **conf,
     )
 
 
