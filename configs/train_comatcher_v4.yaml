@@ -17,7 +17,7 @@
 # The best file is chosen on the real validation scenes (kangaroo, milk), never trained on.
 # Several sets are licensed for non-commercial use only (docs/MODEL_CARD.md names them).
 # Resumable: rerun the same command (checkpoints every 20 steps). From a bare checkout,
-# benchmarks/run_v4.sh does all of it: version 3 in place, the training, the evaluation.
+# `benchmarks/run_candidate.sh configs/train_comatcher_v4.yaml v4` does all of it: version 3 in place, the training, the evaluation.
 #   groupmatch train --config configs/train_comatcher_v4.yaml              # CPU
 #   groupmatch train --config configs/train_comatcher_v4.yaml --device cuda --batch-groups 8
 # Relative paths are relative to the current directory (the project root).

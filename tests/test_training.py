@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from pathlib import Path
@@ -250,6 +251,110 @@ def test_pair_weights_set_each_pairs_share_of_the_group_loss():
     assert pair_weights({"sources": [4, 7]}, 0.25).tolist() == [1.0, 1.0]  # no flags: synthetic
 
 
+def test_distillation_labels_fill_only_the_ignored_keypoints():
+    """A teacher's match counts between two ignored keypoints only; labelled keypoints and
+    padding keep their labels out of the distillation term (-2)."""
+    from groupmatch.training.losses import distillation_labels
+
+    # one pair: 5 source keypoints (the last is padding), 4 target keypoints
+    labels0 = torch.tensor([[0, -2, -2, -2, -2]])  # source 0 labelled -> target 0
+    labels1 = torch.tensor([[0, -2, -1, -2]])  # target 2 labelled unmatched
+    teacher0 = torch.tensor([[1, 3, 2, -1, -1]])  # 1->3 (both ignored), 2->2 (target labelled)
+    teacher1 = torch.tensor([[-1, 0, 2, 1]])
+    mask = torch.tensor([[True, True, True, True, False]])
+    d0, d1 = distillation_labels(labels0, labels1, teacher0, teacher1, mask)
+    assert d0.tolist() == [[-2, 3, -2, -1, -2]]
+    # target 1's teacher partner is source 0 (labelled): ignored; target 3 <-> source 1
+    assert d1.tolist() == [[-2, -2, -2, 1]]
+    no_mask = distillation_labels(labels0, labels1, teacher0, teacher1)[0]
+    assert no_mask.tolist() == [[-2, 3, -2, -1, -1]]
+
+
+def test_distillation_term_adds_its_weight_times_the_ignored_keypoints_nll():
+    from groupmatch.training.losses import comatcher_loss, distillation_labels
+    from groupmatch.training.model import build_model, forward_with_layers
+
+    torch.manual_seed(0)
+    data = _random_group(seed=2)
+    data["labels0"][:, ::2] = -2  # half the source keypoints ignored
+    data["labels1"][:, ::2] = -2  # and half the target's
+    model = build_model({}).train()
+    pred, layer_scores = forward_with_layers(model, data)
+    teacher0 = torch.from_numpy(np.random.default_rng(3).integers(-1, 24, (2, 20)))
+    distill = distillation_labels(
+        data["labels0"], data["labels1"], teacher0, torch.full((2, 24), -1)
+    )
+    ignored = data["labels0"] == -2
+    to_ignored = (teacher0 >= 0) & (teacher0 % 2 == 0)
+    assert ((distill[0] >= -1) == (ignored & ((teacher0 == -1) | to_ignored))).all()
+    assert (distill[1] >= -1).sum() == 2 * 12 and (distill[0] >= 0).sum() > 0
+    plain = comatcher_loss(pred, layer_scores, data)
+    with_term = comatcher_loss(pred, layer_scores, data, distill=distill, distill_weight=0.5)
+    expected = assignment_nll(pred["log_assignment"], *distill).mean()
+    assert with_term["distill"].item() == pytest.approx(expected.item(), rel=1e-5)
+    assert with_term["total"].item() == pytest.approx(
+        plain["total"].item() + 0.5 * expected.item(), rel=1e-5
+    )
+    assert plain["distill"].item() == 0.0
+
+
+def test_training_distills_pairwise_lightglue_on_ignored_keypoints(tmp_path, monkeypatch):
+    """With optim.distill_weight the loss gets labels from pairwise LightGlue's own matches
+    on the ignored keypoints (the teacher: zero gates, frozen); without it no teacher runs."""
+    import groupmatch.training.train as train_module
+    from groupmatch.models.lightglue import LightGlue
+
+    seen = []
+    loss = train_module.comatcher_loss
+
+    def recording_loss(*args):
+        seen.append((args[2], args[7], args[8]))  # data, distill, distill_weight
+        return loss(*args)
+
+    def unlabelled_batch(*args):  # the synthetic labels reach nearly every keypoint
+        data = batch(*args)
+        data["labels0"][:], data["labels1"][:] = -2, -2
+        return data
+
+    batch = train_module.group_batch
+    monkeypatch.setattr(train_module, "comatcher_loss", recording_loss)
+    monkeypatch.setattr(train_module, "group_batch", unlabelled_batch)
+    path = Path(_tiny_config(tmp_path, "d"))
+    conf = yaml.safe_load(path.read_text())
+    conf["optim"]["steps"], conf["optim"]["distill_weight"] = 1, 0.5
+    path.write_text(yaml.safe_dump(conf))
+    train(path, progress=False)
+    ((data, (d0, d1), weight),) = seen
+    assert weight == 0.5
+    # the labels are pairwise LightGlue's matches of this group's pairs (every keypoint is
+    # ignored here; distillation_labels' test covers labelled ones)
+    lightglue = LightGlue(depth_confidence=-1, width_confidence=-1).eval()
+    m, n = data["keypoints_s"].shape[:2]
+    for k in range(m):
+        valid = data["mask_s"][k].bool()
+        with torch.no_grad():
+            out = lightglue(
+                {
+                    "keypoints0": data["keypoints_s"][k][valid][None],
+                    "descriptors0": data["descriptors_s"][k][valid][None],
+                    "image_size0": data["image_size_s"][k][None],
+                    "keypoints1": data["keypoints_t"][None],
+                    "descriptors1": data["descriptors_t"][None],
+                    "image_size1": data["image_size_t"][None],
+                }
+            )
+        assert (d0[k][valid] == out["matches0"][0]).all()  # every keypoint ignored: all of them
+        assert (d0[k][valid] >= 0).sum() > 0 and (d0[k][~valid] == -2).all()
+    log = [json.loads(line) for line in (Path(conf["train"]["out_dir"]) / "log.jsonl").open()]
+    assert log[-1]["distill"] > 0
+    conf["optim"]["distill_weight"] = 0
+    path.write_text(yaml.safe_dump(conf))
+    seen.clear()
+    monkeypatch.setattr(train_module, "lightglue_teacher", None)  # would raise if called
+    train(path, progress=False, resume=False)
+    assert seen[0][1] is None
+
+
 def test_training_weights_lookalike_pairs_by_the_setting(tmp_path, monkeypatch):
     import groupmatch.training.train as train_module
 
@@ -261,7 +366,7 @@ def test_training_weights_lookalike_pairs_by_the_setting(tmp_path, monkeypatch):
         return weigh(group, weight)
 
     def recording_loss(*args):
-        seen.append(("loss", args[-1].tolist()))
+        seen.append(("loss", args[6].tolist()))  # pair_weights
         return loss(*args)
 
     monkeypatch.setattr(train_module, "pair_weights", recording_weights)

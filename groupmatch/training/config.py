@@ -57,6 +57,10 @@ default_config = {
         "batch_groups": 1,  # groups per step (their gradients accumulate)
         # weight of a look-alike source's pair (data.real.lookalikes) in its group's loss
         "lookalike_weight": 1.0,
+        # weight of the distillation term: on the keypoints the labels ignore, pairwise
+        # LightGlue's own matches and unmatched points as labels (losses.distillation_labels);
+        # 0: off (versions 1-4)
+        "distill_weight": 0.0,
     },
     "train": {
         "out_dir": "out/training/run",
@@ -151,6 +155,7 @@ def _sections(conf: dict, path: Path | str) -> list[tuple[str, dict, dict]]:
 OTHER_TYPES = {"train.val_groups": (int, dict)}
 AT_LEAST = {
     "optim.steps": 0, "optim.batch_groups": 1, "optim.warmup": 0, "optim.lookalike_weight": 0,
+    "optim.distill_weight": 0,
     "optim.lr": 0, "train.checkpoint_every": 1, "train.log_every": 1, "train.val_every": 0,
     "data.max_keypoints": 1, "data.images_per_scene": 2,
 }  # fmt: skip

@@ -1,5 +1,6 @@
 """CoMatcher's training loss: LightGlue's assignment NLL per source-target pair plus the binary
-cross-entropy of the per-layer confidences, averaged over the M pairs of a group.
+cross-entropy of the per-layer confidences, averaged over the M pairs of a group; optionally
+a distillation term on the keypoints the labels ignore.
 
 Labels per pair: ``labels0`` (M, N) long, the target keypoint matched to each source keypoint,
 -1 unmatched, -2 ignored (and padding); ``labels1`` (M, T) likewise for target keypoints.
@@ -60,6 +61,33 @@ def confidence_bce(
     return per_layer.mean(0)
 
 
+def distillation_labels(
+    labels0: torch.Tensor,
+    labels1: torch.Tensor,
+    teacher0: torch.Tensor,
+    teacher1: torch.Tensor,
+    mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Labels (M, N), (M, T) for the keypoints ``labels0``/``labels1`` ignore (-2) only, from a
+    teacher's matches ``teacher0`` (M, N) / ``teacher1`` (M, T) (index or -1): its match where
+    both keypoints are ignored, -1 where it leaves one unmatched, -2 elsewhere (every labelled
+    keypoint, a teacher's match to a labelled one, and source padding, False in ``mask``).
+
+    Why: sparse reference labels reach few of a real pair's keypoints; on the rest the loss
+    says nothing, and version 3's passes came to match fewer of them than LightGlue does."""
+    ignored0 = labels0 == -2
+    if mask is not None:
+        ignored0 = ignored0 & mask.bool()
+    ignored1 = labels1 == -2
+    out0, out1 = torch.full_like(labels0, -2), torch.full_like(labels1, -2)
+    pos0 = ignored0 & (teacher0 >= 0) & ignored1.gather(1, teacher0.clamp(min=0))
+    pos1 = ignored1 & (teacher1 >= 0) & ignored0.gather(1, teacher1.clamp(min=0))
+    out0[pos0], out1[pos1] = teacher0[pos0], teacher1[pos1]
+    out0[ignored0 & (teacher0 == -1)] = -1
+    out1[ignored1 & (teacher1 == -1)] = -1
+    return out0, out1
+
+
 def comatcher_loss(
     pred: dict[str, torch.Tensor],
     layer_scores: list[torch.Tensor],
@@ -68,14 +96,18 @@ def comatcher_loss(
     deep_supervision: bool = True,
     filter_threshold: float = 0.1,
     pair_weights: torch.Tensor | None = None,
+    distill: tuple[torch.Tensor, torch.Tensor] | None = None,
+    distill_weight: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """The loss of one group.
 
     pred: CoMatcher output (``log_assignment`` (M, N+1, T+1), ``matches0`` (M, N),
     ``confidences`` (L-1, M, N)); layer_scores: log assignments of layers 0..L-2 through each
     layer's match head (confidences[k] belongs to layer k's output); pair_weights (M,) the
-    weight of each pair in the group's mean (None: equal). Returns ``total`` (scalar), ``nll``
-    (scalar, last layer), ``nll_layers`` (L,) and ``conf`` (scalar) for logging.
+    weight of each pair in the group's mean (None: equal); distill: labels of the ignored
+    keypoints (:func:`distillation_labels`) whose last-layer NLL adds ``distill_weight`` times.
+    Returns ``total`` (scalar), ``nll`` (scalar, last layer), ``nll_layers`` (L,), ``conf`` and
+    ``distill`` (scalars) for logging.
     """
     labels0, labels1 = data["labels0"], data["labels1"]
     final = assignment_nll(pred["log_assignment"], labels0, labels1)  # (M,)
@@ -93,9 +125,13 @@ def comatcher_loss(
     if alpha and len(layer_scores) and pred["confidences"].numel():
         targets = confidence_targets(layer_scores, pred["matches0"], filter_threshold)
         conf = (confidence_bce(pred["confidences"], targets, data.get("mask_s")) * weights).sum()
+    distilled = pred["log_assignment"].new_zeros(())
+    if distill is not None and distill_weight:
+        distilled = (assignment_nll(pred["log_assignment"], *distill) * weights).sum()
     return {
-        "total": nll + alpha * conf,
+        "total": nll + alpha * conf + distill_weight * distilled,
         "nll": nll_layers[-1].detach(),
         "nll_layers": nll_layers.detach(),
         "conf": conf,  # keeps its graph: the heads train by it alone
+        "distill": distilled.detach(),
     }

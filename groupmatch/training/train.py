@@ -38,12 +38,12 @@ from tqdm import tqdm
 from ..config import diff_configs
 from ..errors import GroupmatchError
 from ..io import output_lock
-from ..models.comatcher import MULTIVIEW_PREFIXES
+from ..models.comatcher import MULTIVIEW_PREFIXES, CoMatcher
 from ..models.weights import select_device
 from .batching import cache_dirs, group_batch, load_splits, pair_weights
 from .config import default_config, load_config
 from .curves import late_trend, plot_log, read_log, trend_message
-from .losses import comatcher_loss
+from .losses import comatcher_loss, distillation_labels
 from .metrics import evaluate_groups
 from .model import (
     build_model,
@@ -254,6 +254,16 @@ def cache_locks(conf: dict) -> Iterator[None]:
         yield
 
 
+LOSS_TERMS = ("total", "nll", "conf", "distill")  # logged every log_every steps
+
+
+def lightglue_teacher(mconf: dict, device) -> CoMatcher:
+    """Pairwise LightGlue as CoMatcher runs it in training (zero gates, no correlation, every
+    layer), frozen: the teacher of ``optim.distill_weight``."""
+    teacher = build_model({**mconf, "init": None, "correlation": False}).to(device).train()
+    return teacher.requires_grad_(False)
+
+
 def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> Path:
     tconf, oconf, mconf = conf["train"], conf["optim"], conf["model"]
     out_dir = Path(tconf["out_dir"])
@@ -290,6 +300,8 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     steps = int(oconf["steps"])
     end = steps if stop_after is None else min(steps, int(stop_after))
     params = [p for p in model.parameters() if p.requires_grad]
+    distill_weight = float(oconf["distill_weight"])
+    teacher = lightglue_teacher(mconf, device) if distill_weight else None
     if val_scenes and step == 0 and end > 0:
         # where the curves start, and adaptive LightGlue on the same groups (zero gates and no
         # correlation are LightGlue exactly): the line a trained file has to pass
@@ -315,6 +327,14 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
             data = {k: v.to(device) for k, v in data.items()}
             weights = pair_weights(group, oconf["lookalike_weight"]).to(device)
             pred, layer_scores = forward_with_layers(model, data)
+            distill = None
+            if teacher is not None:
+                with torch.no_grad():
+                    taught = teacher(data)
+                distill = distillation_labels(
+                    data["labels0"], data["labels1"], taught["matches0"], taught["matches1"],
+                    data.get("mask_s"),
+                )  # fmt: skip
             losses = comatcher_loss(
                 pred,
                 layer_scores,
@@ -323,9 +343,11 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
                 oconf["deep_supervision"],
                 model.conf["filter_threshold"],
                 weights,
+                distill,
+                distill_weight,
             )
             (losses["total"] / batch).backward()
-            terms.append({k: float(losses[k].detach()) for k in ("total", "nll", "conf")})
+            terms.append({k: float(losses[k].detach()) for k in LOSS_TERMS})
         if oconf["grad_clip"]:
             torch.nn.utils.clip_grad_norm_(params, oconf["grad_clip"])
         optimizer.step()
