@@ -92,7 +92,8 @@ def test_lr_schedule():
     assert lr_factor(100, 100, 10, 0.1) == pytest.approx(0.1)
 
 
-def _tiny_config(tmp_path, out: str) -> str:
+def _tiny_config(tmp_path, out: str, **optim) -> str:
+    """A config of a few steps on one tiny synthetic scene; ``optim`` settings override."""
     conf = {
         "data": {
             "root": str(tmp_path / "data"),
@@ -106,7 +107,7 @@ def _tiny_config(tmp_path, out: str) -> str:
             "features": {"type": "disk", "max_keypoints": 48, "resize_max": None},
             "max_keypoints": 32,
         },
-        "optim": {"steps": 3, "warmup": 2, "lr": 1e-3},
+        "optim": {"steps": 3, "warmup": 2, "lr": 1e-3, **optim},
         "train": {
             "out_dir": str(tmp_path / out),
             "checkpoint_every": 2,
@@ -319,10 +320,8 @@ def test_training_distills_pairwise_lightglue_on_ignored_keypoints(tmp_path, mon
     batch = train_module.group_batch
     monkeypatch.setattr(train_module, "comatcher_loss", recording_loss)
     monkeypatch.setattr(train_module, "group_batch", unlabelled_batch)
-    path = Path(_tiny_config(tmp_path, "d"))
+    path = Path(_tiny_config(tmp_path, "d", steps=1, distill_weight=0.5))
     conf = yaml.safe_load(path.read_text())
-    conf["optim"]["steps"], conf["optim"]["distill_weight"] = 1, 0.5
-    path.write_text(yaml.safe_dump(conf))
     train(path, progress=False)
     ((data, (d0, d1), weight),) = seen
     assert weight == 0.5
@@ -371,10 +370,8 @@ def test_training_weights_lookalike_pairs_by_the_setting(tmp_path, monkeypatch):
 
     monkeypatch.setattr(train_module, "pair_weights", recording_weights)
     monkeypatch.setattr(train_module, "comatcher_loss", recording_loss)
-    path = Path(_tiny_config(tmp_path, "w"))
+    path = Path(_tiny_config(tmp_path, "w", steps=1, lookalike_weight=0.25))
     conf = yaml.safe_load(path.read_text())
-    conf["optim"]["steps"], conf["optim"]["lookalike_weight"] = 1, 0.25
-    path.write_text(yaml.safe_dump(conf))
     train(path, progress=False)
     # once a group; synthetic groups have no look-alikes
     m = next(v for k, v in seen if k == "loss")
@@ -824,10 +821,9 @@ def test_training_passes_lookalike_negatives_to_the_batches(tmp_path, monkeypatc
         return batch(scene, group, max_keypoints, negatives)
 
     monkeypatch.setattr(train_module, "group_batch", recording)
-    path = Path(_tiny_config(tmp_path, "n"))
+    path = Path(_tiny_config(tmp_path, "n", steps=1))
     conf = yaml.safe_load(path.read_text())
     conf["data"]["real"] = {"lookalike_negatives": True}
-    conf["optim"]["steps"] = 1
     path.write_text(yaml.safe_dump(conf))
     train(path, progress=False)
     assert seen == [True]
