@@ -352,6 +352,10 @@ def test_training_distills_pairwise_lightglue_on_ignored_keypoints(tmp_path, mon
     monkeypatch.setattr(train_module, "lightglue_teacher", None)  # would raise if called
     train(path, progress=False, resume=False)
     assert seen[0][1] is None
+    conf["optim"]["distill_weight"] = -0.5
+    path.write_text(yaml.safe_dump(conf))
+    with pytest.raises(GroupmatchError, match="optim.distill_weight must be at least 0, got -0.5"):
+        train(path, progress=False, resume=False)
 
 
 def test_training_weights_lookalike_pairs_by_the_setting(tmp_path, monkeypatch):
