@@ -19,7 +19,8 @@ gates, ``--correlation`` / ``--no-correlation`` turn the multi-view correlation 
 matches pass pairs left with fewer than N matches again with LightGlue (``matcher.rematch_below``),
 ``--pass-min-overlap X`` leaves pairs the overlap estimate gives less than X out of the passes
 (``matcher.pass_min_overlap``, 0.1 by default; 0 puts every pair in passes), and
-``--pass-max-overlap X`` those it gives more than X (``matcher.pass_max_overlap``, 1: off).
+``--pass-max-overlap X`` those it gives more than X (``matcher.pass_max_overlap``, 0.4 by
+default; 1: off).
 ``kangaroo-wide`` and ``milk-wide`` are wide-baseline subsets of the real validation sets,
 ``kangaroo-all`` and ``milk-all`` the whole sets (tuning data: dense captures, as a collection).
 """
@@ -271,7 +272,7 @@ def main() -> None:
     parser.add_argument(
         "--pass-max-overlap",
         type=float,
-        help="matcher.pass_max_overlap (1: off): pairs estimated higher go to LightGlue",
+        help="matcher.pass_max_overlap (0.4; 1: off): pairs estimated higher go to LightGlue",
     )
     args = parser.parse_args()
 

@@ -10,9 +10,10 @@
 # The file is first exported as the shipped one is (fp16, compact, the depth threshold given:
 # out/training/TAG/export/TAG_dDD.pt). Runs go to out/bench/runs/<scene>/disk_comatcher_TAG-dDD;
 # the shipped default's runs are disk_comatcher_real-d95 (subsets, Strecha) and disk_comatcher.
-# Then the pass gate (matcher.pass_min_overlap, each X of GATES, default "0.1 0.2") on the
-# whole tuning sets, the candidate's and the shipped file's runs (disk_comatcher_TAG-dDD-gateX,
-# disk_comatcher_gateX), and last statue-of-liberty (bench_collections.py: the shipped default,
+# Every groupwise run has the pipeline's pass gates (0.1-0.4 since 2026-12-24). With GATES="X
+# ..." also the gate below at each X (matcher.pass_min_overlap) on the whole tuning sets, the
+# candidate's and the shipped file's runs (disk_comatcher_TAG-dDD-gateX, disk_comatcher_gateX);
+# none by default. Last statue-of-liberty (bench_collections.py: the shipped default,
 # LightGlue and the candidate, out/bench_collections).
 set -u
 cd "$(dirname "$0")/.."
@@ -106,8 +107,8 @@ if step speed; then
     --weights "$F" "$SHIPPED" > "$E/speed.tmp" 2> "$E/speed.err"
   finish speed $?
 fi
-# the pass gate on the tuning collections: the candidate's and the shipped file's runs, gated
-GATES=${GATES:-0.1 0.2}
+# other gates below on the tuning collections: the candidate's and the shipped file's runs
+GATES=${GATES:-}
 gated=()
 for X in $GATES; do
   for who in candidate shipped; do
@@ -122,7 +123,7 @@ for X in $GATES; do
     fi
   done
 done
-if step gate-seeds; then
+if [ -n "$GATES" ] && step gate-seeds; then
   $B/bench_sfm_seeds.py --work out/bench --scenes milk-all kangaroo-all --seeds 0 1 2 \
     --methods disk_lightglue disk_comatcher "disk_comatcher_$SUFFIX" "${gated[@]}" \
     --json "$E/gate-seeds.json" > "$E/gate-seeds.tmp" 2> "$E/gate-seeds.err"
