@@ -439,6 +439,21 @@ def matched_by(summary: dict) -> str:
     )
 
 
+def many_cameras_advice(num_images: int, num_cameras: int, per_image: bool) -> str | None:
+    """The warning for a groupwise run on what looks like internet photos (one camera per
+    image asked for, or at least 5 cameras and one for every 4 images or fewer), else None:
+    there the default is far behind pairwise LightGlue (docs/benchmarks.md, statue-of-liberty).
+    A capture with one or a few cameras, or a video, gets none."""
+    if not (per_image or (num_cameras >= 5 and 4 * num_cameras >= num_images)):
+        return None
+    cameras = "one camera per photo" if per_image else f"{num_cameras} cameras"
+    return (
+        f"{cameras} for {plural(num_images, 'photo')}, as internet photos have: on such "
+        "collections the groupwise default is far behind pairwise matching today (a statue: "
+        "AUC@5 20.4 against 32.2, docs/benchmarks.md); --matcher lightglue is the safer choice"
+    )
+
+
 def make_comatcher(config: Config, **conf):
     """CoMatcher with the multi-view modules of ``matcher.weights``: by default the trained file
     that ships (``groupmatch/weights/comatcher_disk.pt``, docs/MODEL_CARD.md); ``"untrained"``
@@ -634,6 +649,9 @@ def _run_stages(
         )
         per_image = config.camera.mode == "per_image"
         cameras = cameras_by_name(image_dir, names, features_path, known_camera, per_image)
+        advice = many_cameras_advice(len(names), len({id(c) for c in cameras.values()}), per_image)
+        if advice:
+            logger.warning(advice)
         with stage("connecting"):
             connected = connecting.run(
                 groups,

@@ -13,6 +13,7 @@ from conftest import pair_estimates
 
 import groupmatch
 from groupmatch.errors import GroupmatchError
+from groupmatch.pipeline import many_cameras_advice
 
 pytestmark = pytest.mark.slow
 
@@ -190,6 +191,7 @@ def test_pass_gates_match_the_pairs_outside_them_pairwise(eight_images, tmp_path
     assert _matched_alone(out, easy)
     assert third["pass_pairs"] == len(now_passed) <= before["pass_pairs"] - len(easy)
     assert third["registered"] == 8
+    assert "as internet photos have" not in _log(out)  # one camera: no advice to match pairwise
     bad = {**settings, "matcher": {"pass_min_overlap": 1.5}}
     with pytest.raises(
         GroupmatchError, match=r"matcher.pass_min_overlap must be in \[0, 1\], got 1.5"
@@ -199,6 +201,17 @@ def test_pass_gates_match_the_pairs_outside_them_pairwise(eight_images, tmp_path
     message = r"matcher.pass_max_overlap must be above matcher.pass_min_overlap \(0.1\) and at"
     with pytest.raises(GroupmatchError, match=message + r" most 1, got 0.05"):
         groupmatch.reconstruct(eight_images, out, _config_of(bad), progress=False)
+
+
+def test_one_camera_per_photo_gets_the_advice_to_match_pairwise(eight_images, tmp_path, one_thread):
+    """A groupwise run on what looks like internet photos says, once, that pairwise matching
+    is ahead there (pipeline.many_cameras_advice; the one-camera runs above do not)."""
+    settings = {"features": {"type": "disk", "max_keypoints": 256}, "camera": {"mode": "per_image"}}
+    out = tmp_path / "out"
+    summary = groupmatch.reconstruct(eight_images, out, _config_of(settings), progress=False)
+    advice = many_cameras_advice(8, 8, True)
+    assert advice.startswith("one camera per photo for 8 photos, as internet photos have")
+    assert _log(out).count(advice + "\n") == 1 and summary["registered"] == 8
 
 
 @pytest.mark.parametrize("method", ["sift+nn", "disk+comatcher"])
@@ -345,3 +358,18 @@ def test_single_stage_commands_keep_out_consistent(eight_images, tmp_path):
     assert "settings changed (grouping.theta_min), so its grouping cannot be kept" in result.output
     assert cli(*group, "--theta-min", 0.2, "--overwrite").exit_code == 0
     assert not (out / "sparse").exists() and (out / "features.h5").exists()
+
+
+def test_many_cameras_advise_pairwise_matching():
+    """Internet photos (one camera per photo, or many cameras) get the advice to match
+    pairwise; a capture with one or a few cameras does not."""
+    assert many_cameras_advice(135, 120, False) == (
+        "120 cameras for 135 photos, as internet photos have: on such collections the groupwise "
+        "default is far behind pairwise matching today (a statue: AUC@5 20.4 against 32.2, "
+        "docs/benchmarks.md); --matcher lightglue is the safer choice"
+    )
+    assert many_cameras_advice(12, 1, True).startswith("one camera per photo for 12 photos,")
+    assert many_cameras_advice(20, 5, False) is not None  # 5 cameras, one per 4 photos
+    assert many_cameras_advice(21, 5, False) is None  # a few phones around one object
+    assert many_cameras_advice(8, 4, False) is None  # fewer than 5 cameras
+    assert many_cameras_advice(300, 1, False) is None  # one camera: a capture or a video
