@@ -257,11 +257,15 @@ def cache_locks(conf: dict) -> Iterator[None]:
 LOSS_TERMS = ("total", "nll", "conf", "distill")  # logged every log_every steps
 
 
+def pairwise_lightglue(mconf: dict, device) -> CoMatcher:
+    """Pairwise LightGlue as a CoMatcher: zero gates and no correlation are LightGlue exactly."""
+    return build_model({**mconf, "init": None, "correlation": False}).to(device)
+
+
 def lightglue_teacher(mconf: dict, device) -> CoMatcher:
-    """Pairwise LightGlue as CoMatcher runs it in training (zero gates, no correlation, every
-    layer), frozen: the teacher of ``optim.distill_weight``."""
-    teacher = build_model({**mconf, "init": None, "correlation": False}).to(device).train()
-    return teacher.requires_grad_(False)
+    """Pairwise LightGlue as training runs CoMatcher (every layer), frozen: the teacher of
+    ``optim.distill_weight``."""
+    return pairwise_lightglue(mconf, device).train().requires_grad_(False)
 
 
 def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> Path:
@@ -303,9 +307,9 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     distill_weight = float(oconf["distill_weight"])
     teacher = lightglue_teacher(mconf, device) if distill_weight else None
     if val_scenes and step == 0 and end > 0:
-        # where the curves start, and adaptive LightGlue on the same groups (zero gates and no
-        # correlation are LightGlue exactly): the line a trained file has to pass
-        lightglue = build_model({**mconf, "init": None, "correlation": False}).to(device)
+        # where the curves start, and adaptive LightGlue on the same groups: the line a
+        # trained file has to pass
+        lightglue = pairwise_lightglue(mconf, device)
         record = {"step": 0, "val": validate_kinds(model, val_scenes, conf), "seconds": 0}
         record["lightglue"] = validate_kinds(lightglue, val_scenes, conf)
         _log(log_path, record)
