@@ -87,6 +87,7 @@ optim:
   deep_supervision: true
   batch_groups: 1
   distill_weight: 0.5
+  distill_kinds: [real]            # the sparse labels; synthetic and homography ones are exact
 train:
   out_dir: out/training/v5/run
   seed: 0

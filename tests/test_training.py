@@ -320,7 +320,9 @@ def test_training_distills_pairwise_lightglue_on_ignored_keypoints(tmp_path, mon
     batch = train_module.group_batch
     monkeypatch.setattr(train_module, "comatcher_loss", recording_loss)
     monkeypatch.setattr(train_module, "group_batch", unlabelled_batch)
-    path = Path(_tiny_config(tmp_path, "d", steps=1, distill_weight=0.5))
+    path = Path(
+        _tiny_config(tmp_path, "d", steps=1, distill_weight=0.5, distill_kinds=["synthetic"])
+    )
     conf = yaml.safe_load(path.read_text())
     train(path, progress=False)
     ((data, (d0, d1), weight),) = seen
@@ -352,10 +354,25 @@ def test_training_distills_pairwise_lightglue_on_ignored_keypoints(tmp_path, mon
     monkeypatch.setattr(train_module, "lightglue_teacher", None)  # would raise if called
     train(path, progress=False, resume=False)
     assert seen[0][1] is None
+    seen.clear()
     conf["optim"]["distill_weight"] = -0.5
     path.write_text(yaml.safe_dump(conf))
     with pytest.raises(GroupmatchError, match="optim.distill_weight must be at least 0, got -0.5"):
         train(path, progress=False, resume=False)
+    conf["optim"]["distill_weight"], conf["optim"]["distill_kinds"] = 0.5, ["real"]
+    path.write_text(yaml.safe_dump(conf))
+    message = (
+        r"optim.distill_kinds \(real\) names no kind of group that data.mix draws "
+        r"\(synthetic\): the distillation would never act"
+    )
+    with pytest.raises(GroupmatchError, match=message):
+        train(path, progress=False, resume=False)
+    conf["optim"]["distill_kinds"] = ["reel"]
+    path.write_text(yaml.safe_dump(conf))
+    message = r"optim.distill_kinds: unknown kind 'reel' \(expected synthetic, homography, real\)"
+    with pytest.raises(GroupmatchError, match=message):
+        train(path, progress=False, resume=False)
+    assert not seen  # refused as the config is read
 
 
 def test_training_weights_lookalike_pairs_by_the_setting(tmp_path, monkeypatch):

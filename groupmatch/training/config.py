@@ -61,6 +61,10 @@ default_config = {
         # LightGlue's own matches and unmatched points as labels (losses.distillation_labels);
         # 0: off (versions 1-4)
         "distill_weight": 0.0,
+        # the kinds of group it applies to: the real groups' labels are sparse (reference
+        # points); the synthetic and homography labels are exact nearly everywhere, and their
+        # few ignored keypoints are ambiguous ones, not unlabelled ones
+        "distill_kinds": ["real"],
     },
     "train": {
         "out_dir": "out/training/run",
@@ -186,6 +190,27 @@ def check_values(conf: dict, path: Path | str) -> None:
             least = AT_LEAST.get(name)
             if least is not None and isinstance(value, int | float) and not value >= least:
                 raise GroupmatchError(f"{path}: {name} must be at least {least}, got {value!r}")
+    check_distill_kinds(conf, path)
+
+
+def check_distill_kinds(conf: dict, path: Path | str) -> None:
+    """``optim.distill_kinds`` names kinds of group, and with the distillation on at least one
+    that ``data.mix`` draws."""
+    from .records import KINDS
+
+    kinds = list(conf["optim"]["distill_kinds"] or ())
+    unknown = [k for k in kinds if k not in KINDS]
+    if unknown:
+        raise GroupmatchError(
+            f"{path}: optim.distill_kinds: unknown kind {unknown[0]!r} "
+            f"(expected {', '.join(KINDS)})"
+        )
+    drawn = [k for k, share in (conf["data"]["mix"] or {}).items() if share]
+    if conf["optim"]["distill_weight"] and not set(kinds) & set(drawn):
+        raise GroupmatchError(
+            f"{path}: optim.distill_kinds ({', '.join(kinds) or 'none'}) names no kind of group "
+            f"that data.mix draws ({', '.join(drawn)}): the distillation would never act"
+        )
 
 
 __all__ = ["check_settings", "check_values", "default_config", "load_config"]

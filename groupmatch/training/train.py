@@ -305,6 +305,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
     end = steps if stop_after is None else min(steps, int(stop_after))
     params = [p for p in model.parameters() if p.requires_grad]
     distill_weight = float(oconf["distill_weight"])
+    distill_kinds = set(oconf["distill_kinds"] or ())  # config.check_distill_kinds
     teacher = lightglue_teacher(mconf, device) if distill_weight else None
     if val_scenes and step == 0 and end > 0:
         # where the curves start, and adaptive LightGlue on the same groups: the line a
@@ -332,7 +333,7 @@ def _train(conf: dict, resume: bool, stop_after: int | None, progress: bool) -> 
             weights = pair_weights(group, oconf["lookalike_weight"]).to(device)
             pred, layer_scores = forward_with_layers(model, data)
             distill = None
-            if teacher is not None:
+            if teacher is not None and kind in distill_kinds:
                 with torch.no_grad():
                     taught = teacher(data)
                 distill = distillation_labels(
