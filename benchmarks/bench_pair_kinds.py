@@ -72,6 +72,16 @@ def mean_metrics(run: Path, scene: Path, seeds: list[int]) -> dict:
     return {**mean, "auc5_per_seed": [m["auc5"] for m in metrics], "total": metrics[0]["total"]}
 
 
+def metric_cells(m: dict, rotation: bool = False) -> str:
+    """The table cells of a :func:`mean_metrics` record: registered, points, (median rotation
+    error,) AUC@5, AUC@10 and AUC@5 per seed."""
+    rot = f" | {m['rot_err_median_deg']:.3f}" if rotation else ""
+    return (
+        f"{m['registered']:.1f}/{m['total']} | {m['num_points3D']:.0f}{rot} | {m['auc5']:.2f} "
+        f"| {m['auc10']:.2f} | {' '.join(f'{v:.2f}' for v in m['auc5_per_seed'])}"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench")
@@ -139,12 +149,7 @@ def main() -> None:
             for label, run in rows:
                 m = mean_metrics(run, folder, args.seeds)
                 results.append({"scene": scene, "matches": label, **m})
-                print(
-                    f"| {label} | {m['registered']:.1f}/{m['total']} | {m['num_points3D']:.0f} "
-                    f"| {m['rot_err_median_deg']:.3f} | {m['auc5']:.2f} | {m['auc10']:.2f} "
-                    f"| {' '.join(f'{v:.2f}' for v in m['auc5_per_seed'])} |",
-                    flush=True,
-                )
+                print(f"| {label} | {metric_cells(m, rotation=True)} |", flush=True)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

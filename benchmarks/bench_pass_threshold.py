@@ -29,7 +29,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
-from bench_pair_kinds import mean_metrics, run_copy
+from bench_pair_kinds import mean_metrics, metric_cells, run_copy
 from bench_sfm_seeds import scene_folder
 
 from groupmatch.config import MatcherConfig, load_config, save_config
@@ -132,13 +132,8 @@ def main() -> None:
                     continue
                 m = mean_metrics(folder_run, folder, args.seeds)
                 results.append({"scene": scene, "passes": label, "pass_matches": matches, **m})
-                print(
-                    f"| {scene} | {label} | {passes} | {matches} "
-                    f"| {m['registered']:.1f}/{m['total']} "
-                    f"| {m['num_points3D']:.0f} | {m['auc5']:.2f} | {m['auc10']:.2f} "
-                    f"| {' '.join(f'{v:.2f}' for v in m['auc5_per_seed'])} |",
-                    flush=True,
-                )
+                row = f"| {scene} | {label} | {passes} | {matches} | {metric_cells(m)} |"
+                print(row, flush=True)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 
