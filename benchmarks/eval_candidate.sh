@@ -85,9 +85,10 @@ if step strecha-seeds; then
 fi
 # the whole validation sets as collections (43 and 29 photos; most of milk's pipeline pairs are
 # look-alikes, statue-of-liberty's failure): LightGlue and the shipped default, then the file
+# (the features of an earlier run there when one exists, as every other step)
 if step all-base; then
   $B/bench_reconstruct.py --scenes milk-all kangaroo-all --methods disk+lightglue disk+comatcher \
-    --work out/bench --json "$E/all-base.json" > "$E/all-base.tmp" 2> "$E/all-base.err"
+    --reuse-features --work out/bench --json "$E/all-base.json" > "$E/all-base.tmp" 2> "$E/all-base.err"
   finish all-base $?
 fi
 if step all; then
