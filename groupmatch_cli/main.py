@@ -569,10 +569,22 @@ def group(
     help="Groups per step (e.g. 8 on a GPU) [default: the configuration's optim.batch_groups].",
 )
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option(
+    "--status",
+    "show_status",
+    is_flag=True,
+    help="Print where the configuration's run stands (steps, time left, every validation "
+    "against LightGlue, the best step) from its log, and exit; safe while it trains.",
+)
 @friendly_errors
-def train(config_path, restart, steps, device, batch_groups, quiet):
+def train(config_path, restart, steps, device, batch_groups, quiet, show_status):
     """Train CoMatcher's multi-view modules (resumes from its last checkpoint)."""
+    from groupmatch.training.train import status
     from groupmatch.training.train import train as run
+
+    if show_status:
+        click.echo("\n".join(status(config_path)))
+        return
 
     overrides: dict = {}
     if device:

@@ -761,6 +761,66 @@ def test_the_file_to_evaluate_is_picked_by_the_rule_set_before_the_run():
         pick_step(plain[:1])
 
 
+def test_train_status_reads_where_a_run_stands(tmp_path):
+    """`groupmatch train --status`: the pace of the last process (a resumed run's seconds start
+    again; a validation's long interval does not set the pace), every validation against
+    LightGlue's line, the best and the picked step; no log is a one-line error."""
+    from click.testing import CliRunner
+
+    from groupmatch.training.curves import progress_lines, seconds_per_step
+    from groupmatch_cli.main import main
+
+    def rec(step, seconds):
+        return {"step": step, "total": 1.5, "nll": 0.5, "conf": 0.25, "distill": 1.5,
+                "seconds": seconds}  # fmt: skip
+
+    def val(step, auc, matches):
+        real = {"auc@5": auc, "matches_per_pair": matches}
+        return {"step": step, "val": {"real": real, "homography": {"auc@5": 50.0},
+                                      "score": auc}}  # fmt: skip
+
+    # first process: 3 s a step; resumed at step 20: 2 s, and 30 s more for a validation
+    train = [rec(10, 30), rec(20, 60), rec(30, 20), rec(40, 40), rec(50, 90), rec(60, 110)]
+    assert seconds_per_step(train) == 2.0  # median of 2, 5, 2: the resumed process's
+    assert seconds_per_step(train[:2]) == 3.0
+    assert seconds_per_step(train[:3]) is None  # one record of the resumed process
+    start = {**val(0, 47.0, 160.0), "lightglue": {"real": {"auc@5": 41.0,
+             "matches_per_pair": 150.0}, "score": 41.0}}  # fmt: skip
+    lines = progress_lines(train, [start, val(40, 48.5, 158.25)], 100)
+    assert lines == [
+        "step 60 of 100; 2.0 s a step lately, about 0.0 h to go (validations not counted)",
+        "loss at step 60: 1.500 (nll 0.500, conf 0.250, distill 1.500)",
+        "| step | score | homography AUC@5 | homography matches a pair | real AUC@5 "
+        "| real matches a pair |",
+        "|---|---|---|---|---|---|",
+        "| LightGlue | 41.00 |  |  | 41.00 | 150.00 |",
+        "| 0 | 47.00 | 50.00 |  | 47.00 | 160.00 |",
+        "| 40 | 48.50 | 50.00 |  | 48.50 | 158.25 |",
+        "best score: step 40 (48.50)",
+        "to evaluate: step 40, the best score (no look-alike pairs in the log)",
+    ]
+    # the last fifth of 100 steps has no 3 validations yet: the trend says so at step 80+
+    late = progress_lines([rec(90, 10)], [start, val(80, 48.0, 150.0)], 100)
+    assert late[-1] == "validation: fewer than 3 validations in the last fifth of the steps"
+    assert progress_lines([], [], 100) == ["step 0 of 100", "no validation yet"]
+
+    path = _tiny_config(tmp_path, "run")
+    result = CliRunner().invoke(main, ["train", "--config", str(path), "--status"])
+    log = tmp_path / "run" / "log.jsonl"
+    assert result.exit_code == 2
+    assert result.output.strip() == (
+        f"error: {log} does not exist: the run of {path} has not started "
+        f"(groupmatch train --config {path} starts it)"
+    )
+    log.parent.mkdir()
+    log.write_text("".join(json.dumps(r) + "\n" for r in [start, *train[:2]]))
+    result = CliRunner().invoke(main, ["train", "--config", str(path), "--status"])
+    assert result.exit_code == 0, result.output
+    assert result.output.splitlines()[:2] == [f"{log}:", "step 20 of 3"]
+    assert "| 0 | 47.00 | 50.00 |  | 47.00 | 160.00 |" in result.output
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()  # read, nothing trained
+
+
 def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():
     """Views 0-2 see one side, 3-4 the other; the pipeline matches 0-3, 1-3 and 0-4 across (a
     symmetric object). Each look-alike pair gives a group: the look-alike with the views

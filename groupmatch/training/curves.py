@@ -89,6 +89,66 @@ def trend_message(trend: dict | None) -> str:
     )
 
 
+def seconds_per_step(train: list[dict], last: int = 20) -> float | None:
+    """The median time a step took over the last ``last`` logging intervals of the last
+    process (``seconds`` starts again with each resumed run; a validation lengthens one
+    interval: hence the median); None before two records of that process."""
+    restarts = [k for k in range(1, len(train)) if train[k]["seconds"] <= train[k - 1]["seconds"]]
+    current = train[restarts[-1] if restarts else 0 :]
+    rates = [
+        (b["seconds"] - a["seconds"]) / (b["step"] - a["step"])
+        for a, b in zip(current[:-1], current[1:], strict=True)
+        if b["step"] > a["step"]
+    ]
+    return float(np.median(rates[-last:])) if rates else None
+
+
+def progress_lines(train: list[dict], val: list[dict], steps: int) -> list[str]:
+    """Where a run stands, from its log (as :func:`read_log` gives it): the last step, the pace
+    and the time left (validations not counted), the last logged loss terms, and a table of
+    every validation (the score, each kind's AUC@5 and matches a pair; adaptive LightGlue's on
+    the same groups first, where the log has them), then the best step, the step
+    :func:`pick_step` would evaluate and, once the last fifth has validations, the trend."""
+    step = max([r["step"] for r in train + val] or [0])
+    head = f"step {step} of {steps}"
+    pace = seconds_per_step(train)
+    if pace is not None and step < steps:
+        head += f"; {pace:.1f} s a step lately, about {(steps - step) * pace / 3600:.1f} h to go"
+        head += " (validations not counted)"
+    lines = [head]
+    if train:
+        last = train[-1]
+        terms = [f"{k} {last[k]:.3f}" for k in ("nll", "conf", "distill") if k in last]
+        lines.append(f"loss at step {last['step']}: {last['total']:.3f} ({', '.join(terms)})")
+    if not val:
+        return [*lines, "no validation yet"]
+    kinds = sorted({k for r in val for k, v in r["val"].items() if isinstance(v, dict)})
+    columns = [(k, m) for k in kinds for m in ("auc@5", "matches_per_pair")]
+    names = {"auc@5": "AUC@5", "matches_per_pair": "matches a pair"}
+
+    def cells(record: dict) -> str:
+        values = [record.get(k, {}).get(m) for k, m in columns]
+        return " | ".join("" if v is None else f"{v:.2f}" for v in values)
+
+    lines += [
+        "| step | score | " + " | ".join(f"{k} {names[m]}" for k, m in columns) + " |",
+        "|---" * (len(columns) + 2) + "|",
+    ]
+    reference = next((r["lightglue"] for r in val if "lightglue" in r), None)
+    if reference is not None:
+        score = "" if reference.get("score") is None else f"{reference['score']:.2f}"
+        lines.append(f"| LightGlue | {score} | {cells(reference)} |")
+    lines += [f"| {r['step']} | {r['val']['score']:.2f} | {cells(r['val'])} |" for r in val]
+    best = max(val, key=lambda r: (r["val"]["score"], -r["step"]))
+    lines.append(f"best score: step {best['step']} ({best['val']['score']:.2f})")
+    if any(r["step"] > 0 for r in val):
+        pick, why = pick_step(val)
+        lines.append(f"to evaluate: step {pick}, {why}")
+    if step >= steps * 0.8:
+        lines.append(trend_message(late_trend(val, steps)))
+    return lines
+
+
 def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
     """Write the curves of a training log as one PNG; returns its path."""
     train, val = read_log(log_path)
@@ -119,4 +179,12 @@ def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
     return write_picture(png_path, np.concatenate(rows, 0))
 
 
-__all__ = ["late_trend", "pick_step", "plot_log", "read_log", "trend_message"]
+__all__ = [
+    "late_trend",
+    "pick_step",
+    "plot_log",
+    "progress_lines",
+    "read_log",
+    "seconds_per_step",
+    "trend_message",
+]
