@@ -583,6 +583,21 @@ def train(config_path, restart, steps, device, batch_groups, quiet, show_status)
     from groupmatch.training.train import train as run
 
     if show_status:
+        given = [
+            flag
+            for flag, value in [
+                ("--restart", restart),
+                ("--steps", steps is not None),
+                ("--device", device),
+                ("--batch-groups", batch_groups),
+            ]
+            if value
+        ]
+        if given:  # a flag that would change the run, given with one that only reads its log
+            raise GroupmatchError(
+                f"--status only reads the run's log: drop {' and '.join(given)} "
+                "(or drop --status to train)"
+            )
         click.echo("\n".join(status(config_path)))
         return
 

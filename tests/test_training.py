@@ -819,6 +819,14 @@ def test_train_status_reads_where_a_run_stands(tmp_path):
     assert result.output.splitlines()[:2] == [f"{log}:", "step 20 of 3"]
     assert "| 0 | 47.00 | 50.00 |  | 47.00 | 160.00 |" in result.output
     assert not (tmp_path / "run" / "checkpoint.pt").exists()  # read, nothing trained
+    args = ["train", "--config", str(path), "--status", "--restart", "--steps", "5"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2
+    assert result.output.strip() == (
+        "error: --status only reads the run's log: drop --restart and --steps "
+        "(or drop --status to train)"
+    )
+    assert log.read_text().count("\n") == 3  # the log untouched
 
 
 def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():
