@@ -37,7 +37,10 @@ was built while other work shared the machine.
 
 Each run's row is kept in ``--work/<scene>/<method>.json``; a rerun prints the kept rows and
 runs only the missing ones (an interrupted ``reconstruct`` resumes where it stopped; its stage
-times add up over the runs that computed them).
+times add up over the runs that computed them). A kept pipeline run that a rerun under today's
+settings would redo in part (the pipeline's defaults changed since) is set aside with its row
+as ``<method>.oldN`` and run again from its features (``kept_row``); a ``-global`` row is not
+checked against the run it mapped.
 
     .venv/bin/python benchmarks/bench_collections.py --scenes south-building statue-of-liberty
     .venv/bin/python benchmarks/bench_collections.py --scenes south-building --methods ray
@@ -48,6 +51,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -57,12 +61,19 @@ import pycolmap
 from groupmatch.colmap_db import verified_pairs
 from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate, model_covisibility, poses, vector_angle_deg
+from groupmatch.grouping import read_names
 from groupmatch.io import read_pairs
 from groupmatch.mapping import mapper_options, model_stats
 from groupmatch.mapping import reconstruct as map_database
 from groupmatch.pipeline import matching_schedule, reconstruct, stage_grouping, start_from_features
 from groupmatch.reference import REFERENCE, read_reference
-from groupmatch.stages import peak_memory_mb, reset_peak_memory
+from groupmatch.stages import (
+    STAGES,
+    StageRecords,
+    peak_memory_mb,
+    reset_peak_memory,
+    stage_settings,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "datasets" / "real"
@@ -112,12 +123,50 @@ def pipeline_config(scene: str, method: str, work: Path, args) -> object:
     )
 
 
-def run_pipeline(scene: str, method: str, work: Path, args) -> dict:
+def kept_row(work: Path, method: str, config) -> tuple[dict | None, Path | None]:
+    """The kept row of a pipeline method (None when there is none, or when a rerun of its run
+    under ``config`` would redo a stage: the pipeline's defaults changed) and, in that case,
+    the features file the new run may start from. Such a run and its row are set aside as
+    ``METHOD.oldN`` (nothing is deleted)."""
+    path, out = work / f"{method}.json", work / method
+    if not path.is_file():
+        return None, None
+    records = StageRecords(out)  # the pipeline's own rule for what a rerun would redo
+    if not records.exists():  # a run from before the records: nothing to compare with
+        return json.loads(path.read_text()), None
+    names = read_names(out / "images.txt") if (out / "images.txt").is_file() else None
+    settings = stage_settings(config.to_dict(), names)
+    stale = {s: records.stale(s, settings[s]) for s in STAGES if settings[s] is not None}
+    stale = {stage: why for stage, why in stale.items() if why}
+    if not stale:
+        return json.loads(path.read_text()), None
+    n = 1
+    while (work / f"{method}.old{n}").exists() or (work / f"{method}.old{n}.json").exists():
+        n += 1
+    aside = work / f"{method}.old{n}"
+    out.rename(aside)
+    row = json.loads(path.read_text())
+    if row.get("model") and Path(row["model"]).parents[1] == out:  # the model went with it
+        row["model"] = str(aside / Path(row["model"]).relative_to(out))
+    (work / f"{aside.name}.json").write_text(json.dumps(row, indent=1))
+    path.unlink()
+    first = next(iter(stale))
+    print(f"{out}: {first}: {stale[first]}: set aside as {aside.name}, run again", file=sys.stderr)
+    same_features = "features" not in stale
+    features = aside / "features.h5"
+    return None, features if same_features and features.is_file() else None
+
+
+def run_pipeline(scene: str, method: str, work: Path, args, features: Path | None = None) -> dict:
+    """One pipeline run; ``features``: an earlier run's file to start from (else the default's
+    for the methods compared with it)."""
     out = work / method
     config = pipeline_config(scene, method, work, args)
     from_default = method == "lightglue" or is_variant(method)
-    if from_default and not (out / "config.yaml").is_file():
-        start_from_features(out, work / "default" / "features.h5", config)  # the default's
+    if features is None and from_default:
+        features = work / "default" / "features.h5"
+    if features is not None and not (out / "config.yaml").is_file():
+        start_from_features(out, features, config)
     start = time.perf_counter()
     summary = reconstruct(REAL / scene / "images", out, config, progress=False)
     row = {
@@ -359,15 +408,18 @@ def main() -> None:
         methods = ["default", *(m for m in asked if m != "default")]
         for method in methods:
             path = work / f"{method}.json"
-            if path.is_file():
-                row = json.loads(path.read_text())
+            features = None
+            if method != "colmap" and not method.endswith("-global"):  # the pipeline's runs
+                row, features = kept_row(work, method, pipeline_config(scene, method, work, args))
             else:
+                row = json.loads(path.read_text()) if path.is_file() else None
+            if row is None:
                 if method == "colmap":
                     row = run_colmap(scene, work, args)
                 elif method.endswith("-global"):
                     row = run_global(scene, method, work, args)
                 else:
-                    row = run_pipeline(scene, method, work, args)
+                    row = run_pipeline(scene, method, work, args, features)
                 path.write_text(json.dumps(row, indent=1))
             if method in asked:
                 total = len(photo_names(scene, args.first))

@@ -47,6 +47,21 @@ PASS_SETTINGS = {"rematch_below": 0, "pass_min_overlap": 0.0, "pass_max_overlap"
 PIPELINE_GROUPING_SOURCE = {"overlap": "overlap.npy", "names": "images.txt", "symmetrize": None}
 
 
+def settings_changed(old: dict, new: dict) -> list[str]:
+    """The dotted keys of a stage's settings that differ (``config.diff_configs``); where
+    either side is a LightGlue or nearest-neighbour run, the pass options count for nothing
+    (they only schedule CoMatcher's passes; such runs recorded them until 2026-12-24)."""
+
+    def without_passes(settings: dict) -> dict:
+        matcher = {k: v for k, v in settings["matcher"].items() if k not in PASS_SETTINGS}
+        return {**settings, "matcher": matcher}
+
+    types = {s["matcher"].get("type", "comatcher") for s in (old, new) if "matcher" in s}
+    if types - {"comatcher"}:
+        old, new = without_passes(old), without_passes(new)
+    return diff_configs(old, new)
+
+
 def _pick(config: dict, *keys: str) -> dict:
     """The sections or ``section.key`` entries of a configuration dict, nested as there."""
     out: dict = {}
@@ -110,7 +125,7 @@ def stage_settings(config: dict, images: list[str] | None = None) -> dict[str, d
     connecting["matcher"] = {k: v for k, v in config["matcher"].items() if k not in PASS_SETTINGS}
     matcher = dict(config["matcher"])
     for key, off in PASS_SETTINGS.items():  # off: recorded as the runs before the options were
-        if matcher.get(key, off) == off:
+        if matcher.get(key, off) == off or not comatcher:  # no passes: the schedule's options
             matcher.pop(key, None)
     weights = comatcher_weights(matcher["weights"]) if comatcher else matcher["weights"]
     if weights is not None:  # the file's content: a retrained file is matched again
@@ -211,7 +226,7 @@ class StageRecords:
         present = [p.name for p in paths if p.exists()]
         if record is None:
             return f"no record of the settings of {', '.join(present)}" if present else None
-        changed = diff_configs(record["settings"], settings)
+        changed = settings_changed(record["settings"], settings)
         if changed == ["images"]:
             return "the images changed"
         if changed:
@@ -312,7 +327,7 @@ class StageRecords:
         paths = self._paths(stage, required=True)
         if (
             record is None
-            or diff_configs(record["settings"], settings)
+            or settings_changed(record["settings"], settings)
             or not all((self.out_dir / name).exists() for name in record.get("files", []))
         ):  # new, or its files removed since (a changed image list): its time starts anew
             record = self.records[stage] = {

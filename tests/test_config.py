@@ -141,6 +141,30 @@ def test_every_setting_belongs_to_a_stage_or_changes_no_output():
     assert "stages.json" in OUTPUT_FILES
 
 
+def test_pass_options_leave_a_lightglue_run_alone(tmp_path):
+    """A LightGlue run has no passes: a new pass default keeps its matches, and so does a
+    record that holds them (runs recorded them until 2026-12-24); CoMatcher's are redone."""
+    from groupmatch.stages import StageRecords, settings_changed, stage_settings
+
+    lightglue = Config().to_dict()
+    lightglue["matcher"]["type"] = "lightglue"
+    old = {**lightglue, "matcher": {**lightglue["matcher"], "pass_max_overlap": 1.0}}
+    recorded = {"matcher": {**stage_settings(old)["matching"]["matcher"], "pass_min_overlap": 0.1}}
+    now = stage_settings(lightglue)["matching"]
+    assert "pass_min_overlap" not in now["matcher"] and settings_changed(recorded, now) == []
+    recorded["matcher"]["filter_threshold"] = 0.2  # what LightGlue reads still counts
+    assert settings_changed(recorded, now) == ["matcher.filter_threshold"]
+
+    comatcher = Config().to_dict()
+    before = stage_settings(
+        {**comatcher, "matcher": {**comatcher["matcher"], "pass_max_overlap": 1.0}}
+    )
+    records = StageRecords(tmp_path)
+    records.records["matching"] = {"settings": before["matching"], "done": True, "files": []}
+    reason = records.stale("matching", stage_settings(comatcher)["matching"])
+    assert reason == "settings changed (matcher.pass_max_overlap)"
+
+
 def test_the_comatcher_file_is_recorded_by_content(tmp_path):
     from groupmatch.config import COMATCHER_WEIGHTS, WEIGHTS_DIR
     from groupmatch.stages import file_digest, stage_settings

@@ -1,0 +1,71 @@
+"""The benchmark scripts' own bookkeeping (their tables are run by hand, never in tests)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+from groupmatch.config import load_config, save_config
+from groupmatch.stages import StageRecords, stage_settings
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def kept_run(work: Path, method: str, config, row: dict) -> None:
+    """A finished run's folder as the pipeline leaves it (stage records, its features) and
+    the benchmark's row of it."""
+    out = work / method
+    out.mkdir(parents=True)
+    save_config(config, out / "config.yaml")
+    (out / "features.h5").write_bytes(b"features")
+    records = StageRecords(out)
+    for stage, settings in stage_settings(config.to_dict()).items():
+        if settings is not None:
+            records.records[stage] = {"settings": settings, "done": True, "files": []}
+    records.save()
+    (work / f"{method}.json").write_text(json.dumps(row))
+
+
+def test_bench_collections_runs_again_a_row_the_new_defaults_outdate(tmp_path, capsys):
+    """A kept row counts while a rerun of its run would redo nothing (the pipeline's stage
+    records): a run made before the defaults changed is set aside (run and row, nothing
+    deleted) and its features are offered to the new run when their settings are the same."""
+    kept_row = load_script("bench_collections").kept_row
+
+    def config(**matcher):
+        return load_config(None, {"features": {"max_keypoints": 1024}, "matcher": matcher})
+
+    assert kept_row(tmp_path, "default", config()) == (None, None)  # nothing kept
+    kept_run(tmp_path, "default", config(), {"wall": 1.0})
+    assert kept_row(tmp_path, "default", config()) == ({"wall": 1.0}, None)
+
+    model = str(tmp_path / "variant" / "sparse" / "0")
+    kept_run(tmp_path, "variant", config(pass_max_overlap=1.0), {"wall": 2.0, "model": model})
+    row, features = kept_row(tmp_path, "variant", config())
+    assert row is None
+    assert features == tmp_path / "variant.old1" / "features.h5"
+    assert json.loads((tmp_path / "variant.old1.json").read_text()) == {
+        "wall": 2.0,
+        "model": str(tmp_path / "variant.old1" / "sparse" / "0"),  # the model moved with it
+    }
+    assert not (tmp_path / "variant").exists() and not (tmp_path / "variant.json").exists()
+    assert capsys.readouterr().err.strip() == (
+        f"{tmp_path / 'variant'}: matching: settings changed (matcher.pass_max_overlap): "
+        "set aside as variant.old1, run again"
+    )
+    more = load_config(None, {"features": {"max_keypoints": 2048}})
+    kept_run(tmp_path, "variant", more, {"wall": 3.0})
+    assert kept_row(tmp_path, "variant", config()) == (None, None)  # its features do not fit
+    assert json.loads((tmp_path / "variant.old2.json").read_text()) == {"wall": 3.0}
+
+    # LightGlue has no passes: its run from before the gate is kept
+    kept_run(tmp_path, "lightglue", config(type="lightglue", pass_max_overlap=1.0), {"wall": 4.0})
+    assert kept_row(tmp_path, "lightglue", config(type="lightglue")) == ({"wall": 4.0}, None)
