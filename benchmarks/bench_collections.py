@@ -39,8 +39,8 @@ Each run's row is kept in ``--work/<scene>/<method>.json``; a rerun prints the k
 runs only the missing ones (an interrupted ``reconstruct`` resumes where it stopped; its stage
 times add up over the runs that computed them). A kept pipeline run that a rerun under today's
 settings would redo in part (the pipeline's defaults changed since) is set aside with its row
-as ``<method>.oldN`` and run again from its features (``kept_row``); a ``-global`` row is not
-checked against the run it mapped.
+as ``<method>.oldN`` and run again from its features (``kept_row``), and a ``-global`` row
+whose run's database is newer than it is run again too.
 
     .venv/bin/python benchmarks/bench_collections.py --scenes south-building statue-of-liberty
     .venv/bin/python benchmarks/bench_collections.py --scenes south-building --methods ray
@@ -140,21 +140,45 @@ def kept_row(work: Path, method: str, config) -> tuple[dict | None, Path | None]
     stale = {stage: why for stage, why in stale.items() if why}
     if not stale:
         return json.loads(path.read_text()), None
+    aside = set_aside(work, method)
+    first = next(iter(stale))
+    print(f"{out}: {first}: {stale[first]}: set aside as {aside.name}, run again", file=sys.stderr)
+    features = aside / "features.h5"
+    return None, features if "features" not in stale and features.is_file() else None
+
+
+def kept_global_row(work: Path, method: str) -> dict | None:
+    """The kept row of a ``-global`` method, unless the run whose database it mapped was made
+    again since (then it is set aside as ``kept_row`` does)."""
+    path, database = work / f"{method}.json", work / method.removesuffix("-global") / "database.db"
+    if not path.is_file():
+        return None
+    if not database.is_file() or database.stat().st_mtime <= path.stat().st_mtime:
+        return json.loads(path.read_text())
+    aside = set_aside(work, method)
+    print(
+        f"{work / method}: {database} is newer: set aside as {aside.name}, run again",
+        file=sys.stderr,
+    )
+    return None
+
+
+def set_aside(work: Path, method: str) -> Path:
+    """Move a method's run and row to the first free ``METHOD.oldN`` (the row's model path
+    follows the run)."""
+    path, out = work / f"{method}.json", work / method
     n = 1
     while (work / f"{method}.old{n}").exists() or (work / f"{method}.old{n}.json").exists():
         n += 1
     aside = work / f"{method}.old{n}"
-    out.rename(aside)
+    if out.exists():
+        out.rename(aside)
     row = json.loads(path.read_text())
-    if row.get("model") and Path(row["model"]).parents[1] == out:  # the model went with it
+    if row.get("model") and Path(row["model"]).parents[1] == out:
         row["model"] = str(aside / Path(row["model"]).relative_to(out))
     (work / f"{aside.name}.json").write_text(json.dumps(row, indent=1))
     path.unlink()
-    first = next(iter(stale))
-    print(f"{out}: {first}: {stale[first]}: set aside as {aside.name}, run again", file=sys.stderr)
-    same_features = "features" not in stale
-    features = aside / "features.h5"
-    return None, features if same_features and features.is_file() else None
+    return aside
 
 
 def run_pipeline(scene: str, method: str, work: Path, args, features: Path | None = None) -> dict:
@@ -409,7 +433,9 @@ def main() -> None:
         for method in methods:
             path = work / f"{method}.json"
             features = None
-            if method != "colmap" and not method.endswith("-global"):  # the pipeline's runs
+            if method.endswith("-global"):
+                row = kept_global_row(work, method)
+            elif method != "colmap":  # the pipeline's runs
                 row, features = kept_row(work, method, pipeline_config(scene, method, work, args))
             else:
                 row = json.loads(path.read_text()) if path.is_file() else None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 from groupmatch.config import load_config, save_config
@@ -69,3 +70,23 @@ def test_bench_collections_runs_again_a_row_the_new_defaults_outdate(tmp_path, c
     # LightGlue has no passes: its run from before the gate is kept
     kept_run(tmp_path, "lightglue", config(type="lightglue", pass_max_overlap=1.0), {"wall": 4.0})
     assert kept_row(tmp_path, "lightglue", config(type="lightglue")) == ({"wall": 4.0}, None)
+
+
+def test_bench_collections_maps_again_a_database_made_again(tmp_path, capsys):
+    """A ``-global`` row maps a kept run's database: it is kept until that database is newer."""
+    kept_global_row = load_script("bench_collections").kept_global_row
+    (tmp_path / "default").mkdir()
+    database = tmp_path / "default" / "database.db"
+    database.write_bytes(b"db")
+    row = tmp_path / "default-global.json"
+    row.write_text(json.dumps({"wall": 5.0}))
+    os.utime(database, (1000, 1000))
+    os.utime(row, (2000, 2000))
+    assert kept_global_row(tmp_path, "default-global") == {"wall": 5.0}
+    os.utime(database, (3000, 3000))  # the default was run again
+    assert kept_global_row(tmp_path, "default-global") is None
+    assert json.loads((tmp_path / "default-global.old1.json").read_text()) == {"wall": 5.0}
+    assert capsys.readouterr().err.strip() == (
+        f"{tmp_path / 'default-global'}: {database} is newer: set aside as default-global.old1, "
+        "run again"
+    )
