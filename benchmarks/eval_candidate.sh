@@ -29,11 +29,18 @@ D=d${DEPTH#0.}
 F=out/training/$TAG/export/${TAG}_$D.pt
 SUFFIX=$TAG-$D
 SHIPPED=groupmatch/weights/comatcher_disk.pt
-if [ ! -f "$F" ]; then
+# the export records the file it came from: another file under the same TAG is exported again
+# (the steps' tables are the old file's: delete out/bench/eval_TAG to evaluate the new one)
+SOURCE="$W $(sha1sum < "$W" | cut -d' ' -f1)"
+if [ ! -f "$F" ] || [ "$(cat "$F.source" 2>/dev/null)" != "$SOURCE" ]; then
+  if [ -f "$F" ] && ls "$E"/*.md > /dev/null 2>&1; then
+    echo "$E holds the tables of another file than $W: move it away to evaluate this one"; exit 2
+  fi
   mkdir -p "$(dirname "$F")"
   $PY -c "from pathlib import Path; from groupmatch.models.comatcher import CoMatcher; \
 from groupmatch.training.train import export_weights; \
 export_weights(CoMatcher(mv_weights='$W', depth_confidence=$DEPTH), Path('$F'))" || exit 1
+  echo "$SOURCE" > "$F.source"
 fi
 . benchmarks/eval_steps.sh
 # the shipped default's runs the later steps compare with (a new out/ lacks them); LightGlue's

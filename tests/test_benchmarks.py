@@ -90,3 +90,30 @@ def test_bench_collections_maps_again_a_database_made_again(tmp_path, capsys):
         f"{tmp_path / 'default-global'}: {database} is newer: set aside as default-global.old1, "
         "run again"
     )
+
+
+def test_pick_candidate_chooses_over_a_run_and_its_continuation(tmp_path, capsys):
+    """Each run's pick (``curves.pick_step``: trained steps only, so a continuation's step 0,
+    the first run's last file validated again, never counts twice), then the best score."""
+    pick = load_script("pick_candidate").main
+
+    def run(name: str, scores: dict[int, float]) -> Path:
+        folder = tmp_path / name
+        folder.mkdir()
+        records = [
+            {"step": s, "val": {"real": {"auc@5": v}, "score": v}} for s, v in scores.items()
+        ]
+        (folder / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+        for step in scores:
+            (folder / f"comatcher_mv_step{step:05d}.pt").write_bytes(b"weights")
+        return folder
+
+    first = run("v5", {0: 47.15, 200: 46.2, 3000: 47.6})
+    more = run("v5-long", {0: 47.6, 100: 47.4, 200: 47.9})
+    assert pick([first]) == first / "comatcher_mv_step03000.pt"
+    assert pick([first, more]) == more / "comatcher_mv_step00200.pt"
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"{more} step 200: the best score (no look-alike pairs in the log), score 47.90"
+    )
+    lower = run("v5-lower", {0: 47.6, 100: 47.0, 200: 47.6})  # a tie goes to the first run
+    assert pick([first, lower]) == first / "comatcher_mv_step03000.pt"
