@@ -181,11 +181,10 @@ def set_aside(work: Path, method: str) -> Path:
     return aside
 
 
-def run_pipeline(scene: str, method: str, work: Path, args, features: Path | None = None) -> dict:
-    """One pipeline run; ``features``: an earlier run's file to start from (else the default's
-    for the methods compared with it)."""
+def run_pipeline(scene: str, method: str, work: Path, config, features: Path | None = None) -> dict:
+    """One pipeline run under ``config`` (``pipeline_config``); ``features``: an earlier run's
+    file to start from (else the default's for the methods compared with it)."""
     out = work / method
-    config = pipeline_config(scene, method, work, args)
     from_default = method == "lightglue" or is_variant(method)
     if features is None and from_default:
         features = work / "default" / "features.h5"
@@ -432,11 +431,12 @@ def main() -> None:
         methods = ["default", *(m for m in asked if m != "default")]
         for method in methods:
             path = work / f"{method}.json"
-            features = None
+            config, features = None, None
             if method.endswith("-global"):
                 row = kept_global_row(work, method)
             elif method != "colmap":  # the pipeline's runs
-                row, features = kept_row(work, method, pipeline_config(scene, method, work, args))
+                config = pipeline_config(scene, method, work, args)
+                row, features = kept_row(work, method, config)
             else:
                 row = json.loads(path.read_text()) if path.is_file() else None
             if row is None:
@@ -445,7 +445,7 @@ def main() -> None:
                 elif method.endswith("-global"):
                     row = run_global(scene, method, work, args)
                 else:
-                    row = run_pipeline(scene, method, work, args, features)
+                    row = run_pipeline(scene, method, work, config, features)
                 path.write_text(json.dumps(row, indent=1))
             if method in asked:
                 total = len(photo_names(scene, args.first))
