@@ -67,13 +67,7 @@ from groupmatch.mapping import mapper_options, model_stats
 from groupmatch.mapping import reconstruct as map_database
 from groupmatch.pipeline import matching_schedule, reconstruct, stage_grouping, start_from_features
 from groupmatch.reference import REFERENCE, read_reference
-from groupmatch.stages import (
-    STAGES,
-    StageRecords,
-    peak_memory_mb,
-    reset_peak_memory,
-    stage_settings,
-)
+from groupmatch.stages import StageRecords, peak_memory_mb, reset_peak_memory, stage_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "datasets" / "real"
@@ -136,15 +130,14 @@ def kept_row(work: Path, method: str, config) -> tuple[dict | None, Path | None]
         return json.loads(path.read_text()), None
     names = read_names(out / "images.txt") if (out / "images.txt").is_file() else None
     settings = stage_settings(config.to_dict(), names)
-    stale = {s: records.stale(s, settings[s]) for s in STAGES if settings[s] is not None}
-    stale = {stage: why for stage, why in stale.items() if why}
-    if not stale:
+    found = records.first_stale(settings)
+    if found is None:
         return json.loads(path.read_text()), None
+    stage, why = found
     aside = set_aside(work, method)
-    first = next(iter(stale))
-    print(f"{out}: {first}: {stale[first]}: set aside as {aside.name}, run again", file=sys.stderr)
-    features = aside / "features.h5"
-    return None, features if "features" not in stale and features.is_file() else None
+    print(f"{out}: {stage}: {why}: set aside as {aside.name}, run again", file=sys.stderr)
+    features = aside / "features.h5"  # kept unless the features themselves are stale
+    return None, features if stage != "features" and features.is_file() else None
 
 
 def kept_global_row(work: Path, method: str) -> dict | None:

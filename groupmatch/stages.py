@@ -261,27 +261,36 @@ class StageRecords:
             prune_tracks(self.out_dir / "tracks.h5", changed)
         self.remove([s for s in later if s not in ("connecting", "matching")])
 
+    def first_stale(self, settings: dict[str, dict | None]) -> tuple[str, str] | None:
+        """The first stage of a run under ``settings`` whose files cannot be kept, and why;
+        None when a rerun would redo nothing. Reads only."""
+        for stage in STAGES:
+            if settings[stage] is not None:
+                reason = self.stale(stage, settings[stage])
+                if reason:
+                    return stage, reason
+        return None
+
     def plan(self, settings: dict[str, dict | None]) -> list[str]:
         """Before a run: find the first stage of this run whose files cannot be kept, remove
         them and those of every later stage, and say so; returns the stages to redo."""
-        for i, stage in enumerate(STAGES):
-            if settings[stage] is None:
-                continue
-            reason = self.stale(stage, settings[stage])
-            if reason:
-                # an earlier stage writing into a file that goes (connecting: matches.h5) too
-                going = {name for s in STAGES[i:] for name in STAGE_FILES[s]}
-                sharing = [
-                    j
-                    for j, earlier in enumerate(STAGES[:i])
-                    if settings[earlier] is not None and going & set(STAGE_FILES[earlier])
-                ]
-                i = min(sharing, default=i)
-                redo = [s for s in STAGES[i:] if settings[s] is not None]
-                logger.info("%s: redoing %s", reason, ", ".join(redo))
-                self.remove(STAGES[i:])
-                return redo
-        return []
+        found = self.first_stale(settings)
+        if found is None:
+            return []
+        stage, reason = found
+        i = STAGES.index(stage)
+        # an earlier stage writing into a file that goes (connecting: matches.h5) goes too
+        going = {name for s in STAGES[i:] for name in STAGE_FILES[s]}
+        sharing = [
+            j
+            for j, earlier in enumerate(STAGES[:i])
+            if settings[earlier] is not None and going & set(STAGE_FILES[earlier])
+        ]
+        i = min(sharing, default=i)
+        redo = [s for s in STAGES[i:] if settings[s] is not None]
+        logger.info("%s: redoing %s", reason, ", ".join(redo))
+        self.remove(STAGES[i:])
+        return redo
 
     def claim(self, stage: str, settings: dict, overwrite: bool) -> None:
         """For a single-stage command: refuse to replace files of ``stage`` that cannot be kept
