@@ -33,7 +33,7 @@ from groupmatch.training.real import (
     REFERENCE_FEATURES,
     build_reference,
     build_scene,
-    default_real,
+    real_conf,
     scene_seed,
 )
 
@@ -47,7 +47,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     conf = load_config(args.config)["data"]
-    rconf = {**default_real, **(conf.get("real") or {})}
+    rconf = real_conf(conf)
     root = Path(rconf["datasets"])
     scenes = args.scenes or sorted(p.name for p in root.iterdir() if (p / "images").is_dir())
     split_of = {s: "train" for s in rconf["train_scenes"]}

@@ -579,9 +579,6 @@ def group(
 @friendly_errors
 def train(config_path, restart, steps, device, batch_groups, quiet, show_status):
     """Train CoMatcher's multi-view modules (resumes from its last checkpoint)."""
-    from groupmatch.training.train import status
-    from groupmatch.training.train import train as run
-
     if show_status:
         given = [
             flag
@@ -598,8 +595,11 @@ def train(config_path, restart, steps, device, batch_groups, quiet, show_status)
                 f"--status only reads the run's log: drop {' and '.join(given)} "
                 "(or drop --status to train)"
             )
+        from groupmatch.training.curves import status
+
         click.echo("\n".join(status(config_path)))
         return
+    from groupmatch.training.train import train as run
 
     overrides: dict = {}
     if device:

@@ -162,7 +162,8 @@ def test_a_colmap_reference_gets_points_of_other_features(labelled_scene, tmp_pa
     """A COLMAP-like reference (the scene's SIFT points, image 3 unregistered) of a scene
     without gt/ gets DISK points triangulated with its registered cameras held fixed, once, when
     its data.real.colmap settings ask; the labels made before are dropped."""
-    from groupmatch.training.real import build_reference, default_real
+    from groupmatch.training.config import default_real
+    from groupmatch.training.real import build_reference
 
     ref = read_reference(labelled_scene / "reference.h5")
     sift = ref["stats"]["sift"]["points"]  # the SIFT points come first

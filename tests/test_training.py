@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -409,10 +411,10 @@ def test_homography_groups_have_exact_labels_and_tracks(tmp_path):
     import cv2
 
     from groupmatch.training.batching import load_scene
+    from groupmatch.training.config import default_homography
     from groupmatch.training.homography import (
         apply_homography,
         build_photo_scene,
-        default_homography,
         homography_error,
     )
 
@@ -827,6 +829,16 @@ def test_train_status_reads_where_a_run_stands(tmp_path):
         "(or drop --status to train)"
     )
     assert log.read_text().count("\n") == 3  # the log untouched
+    # --status answers without torch (a second or two to import): a new process, as the user's
+    code = (
+        "import sys; from groupmatch_cli.main import main; "
+        f"main(['train', '--config', {str(path)!r}, '--status'], standalone_mode=False); "
+        "print('torch' in sys.modules)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[0] == f"{log}:"
+    assert done.stdout.splitlines()[-1] == "False"
 
 
 def test_lookalike_groups_meet_the_pipeline_where_it_goes_wrong():

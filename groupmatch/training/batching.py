@@ -19,7 +19,7 @@ from ..errors import GroupmatchError
 from ..io import read_features
 from ..models.comatcher import group_inputs
 from . import homography, real, synthetic
-from .records import KINDS
+from .config import KINDS
 
 SOURCES = {
     "synthetic": synthetic.build_split,

@@ -10,6 +10,75 @@ from pathlib import Path
 from ..config import Config, number_as_text, read_config_file
 from ..errors import GroupmatchError
 
+# CoMatcher's own settings a training config's model section may also give
+MODEL_KEYS = (
+    "multiview",
+    "geometric",
+    "correlation",
+    "theta",
+    "source_window",
+    "filter_threshold",
+    "flash",
+)
+
+# the kinds of training group (records.py builds them)
+KINDS = ("synthetic", "homography", "real")
+
+# data.real: the real scenes (real.py)
+default_real = {
+    "datasets": "../shared/datasets/real",  # beside the project root
+    "cache": "out/real",  # per scene: feature files, reference.h5, groups.pt
+    "train_scenes": [],
+    "val_scenes": [],
+    "features": {"type": "disk", "max_keypoints": 2048, "resize_max": None},
+    "reference": {},  # groupmatch.reference.default_reference
+    "colmap": {},  # per scene without gt/: groupmatch.reference.default_colmap
+    "depth_px": 2.0,
+    "match_px": 3.0,
+    "unmatched_px": 5.0,
+    "depth_margin": 1.5,  # depth bounds: the 1st-99th percentile of the image's points, widened
+    "segment_samples": 64,
+    "max_stretch": 2.0,
+    # the occlusion rule (None: off, as version 3 was labelled): hidden when the view's points
+    # around the projection are nearer than its depth by this factor
+    "occlusion_ratio": None,
+    "occlusion_px": 8.0,
+    # groups with look-alike sources (records.lookalike_groups), at most this many a scene
+    # beyond max_groups (0: none, as version 3), from the pairs the pipeline's overlap stage
+    # (retrieval.run on the scene's features, kept in <cache>/<scene>/overlap) would match
+    "lookalikes": 0,
+    "lookalike_max_covisibility": 0.02,
+    # in training, a look-alike source's ignored keypoints (and the target's, against it) count
+    # as unmatched: the pair shares almost no points, and the labels reach only the few
+    # keypoints with a reference depth (batching.group_batch; the caches do not change)
+    "lookalike_negatives": False,
+    "no_epipolar_scenes": [],  # only the point rule labels unmatched (a moving background)
+    "groups_per_target": 1,
+    # At most this many groups per scene, drawn evenly: a 184-photo scene does not outweigh a
+    # 29-photo one, and its labels (LightGlue on every source pair) stay within an hour on a CPU.
+    "max_groups": None,
+    "seed": 7000,
+}
+
+# data.homography: warped photos (homography.py)
+default_homography = {
+    "size": [480, 320],  # view (width, height)
+    "views": 5,  # per photo: each is the target of one group
+    "scale": [0.45, 1.0],  # side of the crop over the photo's (smaller is a zoom-in)
+    "rotation": 30.0,  # degrees, uniform in +-
+    "perspective": 0.25,  # corner jitter over the crop's side
+    "brightness": 0.25,
+    "contrast": [0.7, 1.3],
+    "gamma": [0.7, 1.4],
+    "noise": 6.0,  # largest Gaussian noise sigma, grey levels
+    "blur": 1.5,  # largest Gaussian blur sigma, pixels
+    "min_matches": 30,  # true matches a source needs with the target
+    "train_photos": None,  # photos of each split that give a scene (None: all)
+    "val_photos": None,
+    "seed": 5000,  # of the first training photo's warps (validation: + 100000)
+    "features": None,  # None: data.features
+}
+
 default_config = {
     "data": {
         "root": "out/training/data",
@@ -31,8 +100,8 @@ default_config = {
         "tracks": "true_matches",
         # share of training groups from each source: 3D synthetic scenes, homographies of photos
         "mix": {"synthetic": 1.0, "homography": 0.0},
-        "homography": {},  # groupmatch.training.homography.default_homography, train/val_photos
-        "real": {},  # groupmatch.training.real.default_real: scenes of each split, label settings
+        "homography": {},  # default_homography above, train/val_photos
+        "real": {},  # default_real above: scenes of each split, label settings
     },
     "model": {
         "multiview": True,
@@ -112,8 +181,6 @@ def check_settings(user: dict, path: Path | str) -> None:
     """A section or setting the training does not know (a typo would otherwise leave the
     default in place without a word) is a GroupmatchError naming it, with the nearest known
     one."""
-    from .model import MODEL_KEYS
-
     unknown = set(user) - set(default_config)
     if unknown == set(user) and unknown <= {f.name for f in fields(Config)}:
         raise GroupmatchError(
@@ -137,9 +204,6 @@ def check_settings(user: dict, path: Path | str) -> None:
 def _sections(conf: dict, path: Path | str) -> list[tuple[str, dict, dict]]:
     """(name, given settings, defaults) of each section a config holds; a section that is not
     a mapping is a GroupmatchError."""
-    from .homography import default_homography
-    from .real import default_real
-
     out = []
     for name, defaults in default_config.items():
         out.append((name, conf.get(name), defaults))
@@ -196,8 +260,6 @@ def check_values(conf: dict, path: Path | str) -> None:
 def check_distill_kinds(conf: dict, path: Path | str) -> None:
     """``optim.distill_kinds`` names kinds of group, and with the distillation on at least one
     that ``data.mix`` draws."""
-    from .records import KINDS
-
     kinds = list(conf["optim"]["distill_kinds"] or ())
     unknown = [k for k in kinds if k not in KINDS]
     if unknown:

@@ -10,8 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import GroupmatchError
 from ..text import plural
 from ..viz import draw_curves, write_picture
+from .config import load_config
 
 
 def read_log(path: Path | str) -> tuple[list[dict], list[dict]]:
@@ -147,6 +149,22 @@ def progress_lines(train: list[dict], val: list[dict], steps: int) -> list[str]:
     if step >= steps * 0.8:
         lines.append(trend_message(late_trend(val, steps)))
     return lines
+
+
+def status(config_path: Path | str) -> list[str]:
+    """Where the run of a training config stands (``groupmatch train --status``): its log read,
+    nothing written, so it may be asked while the run goes on (``progress_lines``). Imports no
+    torch, so it answers at once."""
+    conf = load_config(config_path)
+    log_path = Path(conf["train"]["out_dir"]) / conf["train"]["log"]
+    if not log_path.is_file():
+        raise GroupmatchError(
+            f"{log_path} does not exist: the run of {config_path} has not started "
+            f"(groupmatch train --config {config_path} starts it)"
+        )
+    train_records, val_records = read_log(log_path)
+    steps = int(conf["optim"]["steps"])
+    return [f"{log_path}:", *progress_lines(train_records, val_records, steps)]
 
 
 def plot_log(log_path: Path | str, png_path: Path | str) -> Path:

@@ -25,26 +25,9 @@ from ..errors import GroupmatchError
 from ..features import extract
 from ..io import read_features
 from ..synthetic.geometry import labels_from_projections
+from .config import default_homography
 from .records import CACHE, feature_record, label_group, save_atomic
 from .synthetic import texture_splits
-
-default_homography = {
-    "size": [480, 320],  # view (width, height)
-    "views": 5,  # per photo: each is the target of one group
-    "scale": [0.45, 1.0],  # side of the crop over the photo's (smaller is a zoom-in)
-    "rotation": 30.0,  # degrees, uniform in +-
-    "perspective": 0.25,  # corner jitter over the crop's side
-    "brightness": 0.25,
-    "contrast": [0.7, 1.3],
-    "gamma": [0.7, 1.4],
-    "noise": 6.0,  # largest Gaussian noise sigma, grey levels
-    "blur": 1.5,  # largest Gaussian blur sigma, pixels
-    "min_matches": 30,  # true matches a source needs with the target
-    "train_photos": None,  # photos of each split that give a scene (None: all)
-    "val_photos": None,
-    "seed": 5000,  # of the first training photo's warps (validation: + 100000)
-    "features": None,  # None: data.features
-}
 
 _SHIFT = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]], np.float64)  # OpenCV -> COLMAP pixels
 
@@ -217,7 +200,6 @@ __all__ = [
     "apply_homography",
     "build_photo_scene",
     "build_split",
-    "default_homography",
     "homography_error",
     "homography_labels",
     "photometric",

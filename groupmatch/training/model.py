@@ -16,16 +16,7 @@ from torch import nn
 
 from ..errors import GroupmatchError
 from ..models.comatcher import CoMatcher
-
-MODEL_KEYS = (
-    "multiview",
-    "geometric",
-    "correlation",
-    "theta",
-    "source_window",
-    "filter_threshold",
-    "flash",
-)
+from .config import MODEL_KEYS
 
 
 def check_init(conf: dict) -> None:

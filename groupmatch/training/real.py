@@ -57,6 +57,7 @@ from ..reference import (
     read_reference,
     reference_covisibility,
 )
+from .config import default_real
 from .records import (
     CACHE,
     camera_record,
@@ -78,41 +79,6 @@ LABEL_SETTINGS = (
 )  # fmt: skip
 # the data.real settings the groups depend on beyond the labels
 GROUP_SETTINGS = ("groups_per_target", "max_groups", "lookalikes", "lookalike_max_covisibility")
-
-default_real = {
-    "datasets": "../shared/datasets/real",  # beside the project root
-    "cache": "out/real",  # per scene: feature files, reference.h5, groups.pt
-    "train_scenes": [],
-    "val_scenes": [],
-    "features": {"type": "disk", "max_keypoints": 2048, "resize_max": None},
-    "reference": {},  # groupmatch.reference.default_reference
-    "colmap": {},  # per scene without gt/: groupmatch.reference.default_colmap
-    "depth_px": 2.0,
-    "match_px": 3.0,
-    "unmatched_px": 5.0,
-    "depth_margin": 1.5,  # depth bounds: the 1st-99th percentile of the image's points, widened
-    "segment_samples": 64,
-    "max_stretch": 2.0,
-    # the occlusion rule (None: off, as version 3 was labelled): hidden when the view's points
-    # around the projection are nearer than its depth by this factor
-    "occlusion_ratio": None,
-    "occlusion_px": 8.0,
-    # groups with look-alike sources (records.lookalike_groups), at most this many a scene
-    # beyond max_groups (0: none, as version 3), from the pairs the pipeline's overlap stage
-    # (retrieval.run on the scene's features, kept in <cache>/<scene>/overlap) would match
-    "lookalikes": 0,
-    "lookalike_max_covisibility": 0.02,
-    # in training, a look-alike source's ignored keypoints (and the target's, against it) count
-    # as unmatched: the pair shares almost no points, and the labels reach only the few
-    # keypoints with a reference depth (batching.group_batch; the caches do not change)
-    "lookalike_negatives": False,
-    "no_epipolar_scenes": [],  # only the point rule labels unmatched (a moving background)
-    "groups_per_target": 1,
-    # At most this many groups per scene, drawn evenly: a 184-photo scene does not outweigh a
-    # 29-photo one, and its labels (LightGlue on every source pair) stay within an hour on a CPU.
-    "max_groups": None,
-    "seed": 7000,
-}
 
 
 class View:
@@ -579,7 +545,6 @@ __all__ = [
     "build_scene",
     "build_split",
     "cap_groups",
-    "default_real",
     "epipolar_far",
     "keypoint_points",
     "label_groups",

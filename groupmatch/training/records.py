@@ -33,7 +33,6 @@ from ..io import atomic_write
 from ..tracks import build_tracks
 
 CACHE = "groups.pt"
-KINDS = ("synthetic", "homography", "real")
 
 
 def label_vectors(
@@ -216,7 +215,6 @@ def inference_tracks(
 
 __all__ = [
     "CACHE",
-    "KINDS",
     "camera_record",
     "feature_record",
     "inference_tracks",

@@ -42,7 +42,7 @@ from ..models.comatcher import MULTIVIEW_PREFIXES, CoMatcher
 from ..models.weights import select_device
 from .batching import cache_dirs, group_batch, load_splits, pair_weights
 from .config import default_config, load_config
-from .curves import late_trend, plot_log, progress_lines, read_log, trend_message
+from .curves import late_trend, plot_log, read_log, trend_message
 from .losses import comatcher_loss, distillation_labels
 from .metrics import evaluate_groups
 from .model import (
@@ -240,21 +240,6 @@ def train(
             torch.set_num_threads(threads)
 
 
-def status(config_path: Path | str) -> list[str]:
-    """Where the run of a training config stands (``groupmatch train --status``): its log read,
-    nothing written, so it may be asked while the run goes on (``curves.progress_lines``)."""
-    conf = load_config(config_path)
-    log_path = Path(conf["train"]["out_dir"]) / conf["train"]["log"]
-    if not log_path.is_file():
-        raise GroupmatchError(
-            f"{log_path} does not exist: the run of {config_path} has not started "
-            f"(groupmatch train --config {config_path} starts it)"
-        )
-    train_records, val_records = read_log(log_path)
-    steps = int(conf["optim"]["steps"])
-    return [f"{log_path}:", *progress_lines(train_records, val_records, steps)]
-
-
 @contextlib.contextmanager
 def cache_locks(conf: dict) -> Iterator[None]:
     """Hold the lock of each label cache folder while the caches are built (or found built):
@@ -413,7 +398,6 @@ __all__ = [
     "export_weights",
     "load_config",
     "lr_factor",
-    "status",
     "train",
     "validate",
 ]
