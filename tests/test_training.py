@@ -930,7 +930,7 @@ def test_training_passes_lookalike_negatives_to_the_batches(tmp_path, monkeypatc
     assert seen == [True]
 
 
-def test_curves_draw_the_lookalike_matches_where_the_log_has_them(tmp_path):
+def test_curves_draw_lookalike_matches_and_the_distillation_where_the_log_has_them(tmp_path):
     import json
 
     import cv2
@@ -956,3 +956,15 @@ def test_curves_draw_the_lookalike_matches_where_the_log_has_them(tmp_path):
             fifth, sixth = image[520:, :420], image[520:, 420:]
             assert (fifth.max(2) - fifth.min(2) > 60).sum() > 100
             assert (sixth == 255).all()
+    # a run with the distillation draws its loss as a third curve of the first panel
+    from groupmatch.viz import group_colors
+
+    third = group_colors(3)[2].astype(int)
+    for distill in (None, 0.5):
+        rows = [{**r, "distill": distill} for r in train_rows] + [val(0), val(200)]
+        log = tmp_path / "distill.jsonl"
+        log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        picture = cv2.imread(str(plot_log(log, tmp_path / "distill.png")))[..., ::-1]  # RGB
+        loss_panel = picture[:260, :420]
+        drawn = (np.abs(loss_panel.astype(int) - third).sum(2) < 30).sum()
+        assert (drawn > 50) == (distill is not None), drawn

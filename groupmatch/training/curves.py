@@ -170,10 +170,12 @@ def status(config_path: Path | str) -> list[str]:
 def plot_log(log_path: Path | str, png_path: Path | str) -> Path:
     """Write the curves of a training log as one PNG; returns its path."""
     train, val = read_log(log_path)
-    steps = [r["step"] for r in train]
-    panels = [
-        draw_curves({k: (steps, [r[k] for r in train]) for k in ("nll", "conf")}, "training loss")
-    ]
+    losses = {}
+    for term in ("nll", "conf", "distill"):  # the distillation's only where a run has it
+        found = [r for r in train if r.get(term) is not None]
+        if found:
+            losses[term] = ([r["step"] for r in found], [r[term] for r in found])
+    panels = [draw_curves(losses, "training loss")]
     kinds = sorted({k for r in val for k, v in r["val"].items() if isinstance(v, dict)})
     reference = next((r["lightglue"] for r in val if "lightglue" in r), {})
     metrics = ["auc@5", "precision", "recall"]
