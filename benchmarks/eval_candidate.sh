@@ -68,16 +68,17 @@ if step seeds; then
     --json "$E/seeds.json" > "$E/seeds.tmp" 2> "$E/seeds.err"
   finish seeds $?
 fi
-for scenes in "milk-wide kangaroo-wide" "fountain-P11 Herz-Jesus-P8"; do
-  name=precision-${scenes%%-*}
+# matches before verification against the true cameras, once the candidate's runs exist there
+precision() {
+  local name=$1; shift
   if step "$name"; then
-    # shellcheck disable=SC2086
-    $B/bench_match_precision.py --work out/bench --scenes $scenes --pose-seeds 20 \
+    $B/bench_match_precision.py --work out/bench --scenes "$@" --pose-seeds 20 \
       --methods disk_lightglue disk_comatcher_real-d95 "disk_comatcher_$SUFFIX" \
       > "$E/$name.tmp" 2> "$E/$name.err"
     finish "$name" $?
   fi
-done
+}
+precision precision-milk milk-wide kangaroo-wide
 if step strecha; then
   $B/bench_reconstruct.py --scenes fountain-P11 Herz-Jesus-P8 --methods disk+lightglue disk+comatcher \
     --reuse-features --weights "$F" --correlation --suffix "$SUFFIX" --work out/bench \
@@ -90,6 +91,7 @@ if step strecha-seeds; then
     --json "$E/strecha-seeds.json" > "$E/strecha-seeds.tmp" 2> "$E/strecha-seeds.err"
   finish strecha-seeds $?
 fi
+precision precision-fountain fountain-P11 Herz-Jesus-P8
 # the whole validation sets as collections (43 and 29 photos; most of milk's pipeline pairs are
 # look-alikes, statue-of-liberty's failure): LightGlue and the shipped default, then the file
 # (the features of an earlier run there when one exists, as every other step)
