@@ -77,6 +77,7 @@ def main() -> None:
         f"| correct vs {args.methods[0]} | wrong vs {args.methods[0]} |{poses}"
     )
     print("|" + "---|" * (9 + bool(poses)))
+    missing = []
     for scene in args.scenes:
         gt = load_ground_truth(scene_folder(args.work, scene))
         base = None
@@ -84,13 +85,15 @@ def main() -> None:
             run = args.work / "runs" / scene / method
             if not (run / "matches.h5").is_file():
                 print(f"| {scene} | {method} | (no run in {run}) |")
+                missing.append(run)
                 continue
             pairs, matches, correct, errors = run_counts(run, gt, args.px, args.pose_seeds)
             wrong = matches - correct
-            base = base or (correct, wrong)
-            change = [
-                f"{100 * (now / max(then, 1) - 1):+.1f}%"
-                for now, then in zip((correct, wrong), base, strict=True)
+            if method == args.methods[0]:
+                base = (correct, wrong)
+            change = [  # against the first method's run only: "-" where it has none
+                f"{100 * (now / max(then, 1) - 1):+.1f}%" if base else "-"
+                for now, then in zip((correct, wrong), base or (0, 0), strict=True)
             ]
             print(
                 f"| {scene} | {method} | {pairs} | {matches} | {correct} | {wrong} | "
@@ -102,6 +105,11 @@ def main() -> None:
                 ),
                 flush=True,
             )
+    if missing:  # the table stands, but a script that asked for these rows must not go on
+        raise SystemExit(
+            f"error: no matches.h5 in {', '.join(map(str, missing))}: run bench_reconstruct.py "
+            "for those scenes and methods first"
+        )
 
 
 if __name__ == "__main__":

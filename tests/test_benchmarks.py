@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 from groupmatch.config import load_config, save_config
@@ -117,3 +119,20 @@ def test_pick_candidate_chooses_over_a_run_and_its_continuation(tmp_path, capsys
     )
     lower = run("v5-lower", {0: 47.6, 100: 47.0, 200: 47.6})  # a tie goes to the first run
     assert pick([first, lower]) == first / "comatcher_mv_step03000.pt"
+
+
+def test_match_precision_fails_when_a_method_has_no_run(tmp_path):
+    """A method asked for with no run keeps its row ("no run") and ends the script with a
+    one-line error and exit 1, so an evaluation step that needed the row is not recorded done."""
+    done = subprocess.run(
+        [sys.executable, str(BENCHMARKS / "bench_match_precision.py"), "--work", str(tmp_path),
+         "--scenes", "fountain-P11", "--methods", "disk_lightglue", "mine"],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    run = tmp_path / "runs" / "fountain-P11"
+    assert done.returncode == 1
+    assert f"| fountain-P11 | mine | (no run in {run / 'mine'}) |" in done.stdout.splitlines()
+    assert done.stderr.strip() == (
+        f"error: no matches.h5 in {run / 'disk_lightglue'}, {run / 'mine'}: run "
+        "bench_reconstruct.py for those scenes and methods first"
+    )
