@@ -13,6 +13,10 @@ verifies them (COLMAP's two-view geometry with the true camera, N RANSAC seeds) 
 relative poses' AUC@5/10/20 against the true ones is printed: what the matches give before
 the mapper (a pair with fewer than 15 inliers counts as failed).
 
+With ``--passes`` only the pairs that a CoMatcher pass matched in one of the methods' runs
+count (every method on those same pairs): where a groupwise run and LightGlue's can differ by
+more than the intra-group pairs' verification.
+
     .venv/bin/python benchmarks/bench_match_precision.py --work out/bench \\
         --scenes fountain-P11 Herz-Jesus-P8 templeRing \\
         --methods disk_lightglue disk_comatcher disk_comatcher_v2w98
@@ -21,6 +25,7 @@ the mapper (a pair with fewer than 15 inliers counts as failed).
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -30,16 +35,25 @@ from bench_sfm_seeds import scene_folder
 
 from groupmatch.colmap_db import verify_pair
 from groupmatch.evaluate import pose_auc
-from groupmatch.io import read_features, read_matches_of_pairs, read_pairs
+from groupmatch.io import (
+    names_to_pair,
+    pair_contexts,
+    read_features,
+    read_matches_of_pairs,
+    read_pairs,
+)
 from groupmatch.synthetic.geometry import load_ground_truth
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_counts(run: Path, gt: dict, px: float, pose_seeds: int = 0) -> tuple[int, int, int, list]:
-    """(pairs, matches, correct, pose errors) over the pairs of one run; the errors (degrees,
-    ``pose_seeds`` a pair) of the pairs' verified relative poses, empty when 0 seeds."""
-    pairs = read_pairs(run / "pairs.txt")
+def run_counts(
+    run: Path, gt: dict, px: float, pose_seeds: int = 0, only: set | None = None
+) -> tuple[int, int, int, list]:
+    """(pairs, matches, correct, pose errors) over the pairs of one run (those in ``only``
+    when given); the errors (degrees, ``pose_seeds`` a pair) of the pairs' verified relative
+    poses, empty when 0 seeds."""
+    pairs = [p for p in read_pairs(run / "pairs.txt") if only is None or tuple(p) in only]
     names = {n for p in pairs for n in p}
     keypoints = {n: read_features(run / "features.h5", n)["keypoints"] for n in names}
     matches = correct = 0
@@ -57,6 +71,19 @@ def run_counts(run: Path, gt: dict, px: float, pose_seeds: int = 0) -> tuple[int
     return len(pairs), matches, correct, errors
 
 
+def pass_pairs(runs: list[Path]) -> set[tuple[str, str]]:
+    """The pairs (as the runs' ``pairs.txt`` orders them) that a CoMatcher pass matched in
+    any of ``runs`` (their stored context names sources)."""
+    found = set()
+    for run in runs:
+        contexts = pair_contexts(run / "matches.h5")
+        for a, b in read_pairs(run / "pairs.txt"):
+            context = contexts.get(names_to_pair(a, b)) or contexts.get(names_to_pair(b, a))
+            if context and "sources" in json.loads(context):
+                found.add((a, b))
+    return found
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "bench")
@@ -67,6 +94,11 @@ def main() -> None:
     )
     parser.add_argument(
         "--pose-seeds", type=int, default=0, help="RANSAC seeds a pair for the pose AUC (0: none)"
+    )
+    parser.add_argument(
+        "--passes",
+        action="store_true",
+        help="count only the pairs a CoMatcher pass matched in one of the methods' runs",
     )
     args = parser.parse_args()
     poses = " pair-pose AUC@5 / 10 / 20 |" if args.pose_seeds else ""
@@ -81,13 +113,16 @@ def main() -> None:
     for scene in args.scenes:
         gt = load_ground_truth(scene_folder(args.work, scene))
         base = None
+        runs = [args.work / "runs" / scene / m for m in args.methods]
+        present = [run for run in runs if (run / "matches.h5").is_file()]
+        only = pass_pairs(present) if args.passes else None
         for method in args.methods:
             run = args.work / "runs" / scene / method
             if not (run / "matches.h5").is_file():
                 print(f"| {scene} | {method} | (no run in {run}) |")
                 missing.append(run)
                 continue
-            pairs, matches, correct, errors = run_counts(run, gt, args.px, args.pose_seeds)
+            pairs, matches, correct, errors = run_counts(run, gt, args.px, args.pose_seeds, only)
             wrong = matches - correct
             if method == args.methods[0]:
                 base = (correct, wrong)

@@ -136,3 +136,29 @@ def test_match_precision_fails_when_a_method_has_no_run(tmp_path):
         f"error: no matches.h5 in {run / 'disk_lightglue'}, {run / 'mine'}: run "
         "bench_reconstruct.py for those scenes and methods first"
     )
+
+
+def test_match_precision_counts_the_pass_pairs_of_any_run(tmp_path, monkeypatch):
+    """``--passes``: the pairs a CoMatcher pass matched (their context names sources) in any of
+    the runs, as ``pairs.txt`` orders them; intra-group and pairwise pairs are left out."""
+    import h5py
+    import numpy as np
+
+    from groupmatch.io import write_matches, write_pairs
+
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    pass_pairs = load_script("bench_match_precision").pass_pairs
+    m0, s0 = np.array([0, -1]), np.array([0.9, 0.0])
+    stored = {  # run: (source, target, context) as the pipeline writes them
+        "one": [("a", "b", '{"group": ["a", "c"]}'), ("c", "d", '{"sources": ["c"]}')],
+        "two": [("b", "c", None), ("d", "a", '{"sources": ["d", "b"], "target": "a"}')],
+    }
+    for name, rows in stored.items():
+        run = tmp_path / name
+        run.mkdir()
+        write_pairs(run / "pairs.txt", [("a", "b"), ("c", "d"), ("b", "c"), ("a", "d")])
+        with h5py.File(run / "matches.h5", "w") as fd:
+            for source, target, context in rows:
+                write_matches(fd, source, target, m0, s0, context)
+    assert pass_pairs([tmp_path / "one"]) == {("c", "d")}
+    assert pass_pairs([tmp_path / "one", tmp_path / "two"]) == {("c", "d"), ("a", "d")}
