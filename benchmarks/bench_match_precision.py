@@ -116,8 +116,7 @@ def main() -> None:
         runs = [args.work / "runs" / scene / m for m in args.methods]
         present = [run for run in runs if (run / "matches.h5").is_file()]
         only = pass_pairs(present) if args.passes else None
-        for method in args.methods:
-            run = args.work / "runs" / scene / method
+        for method, run in zip(args.methods, runs, strict=True):
             if not (run / "matches.h5").is_file():
                 print(f"| {scene} | {method} | (no run in {run}) |")
                 missing.append(run)
