@@ -11,10 +11,9 @@
 #
 #   setsid nohup bash benchmarks/run_candidate.sh configs/train_comatcher_v5.yaml v5 > out/logs/v5.log 2>&1 &
 #
-# The config's train.out_dir must be out/training/TAG/run (both candidates' are). Configs after
-# TAG continue the run (each from the last one's file, e.g. configs/train_comatcher_v5_long.yaml
-# where version 5 was not flat at its end): trained in turn, and the file is picked over all
-# the runs (pick_candidate.py).
+# Configs after TAG continue the run (each from the last one's file, e.g.
+# configs/train_comatcher_v5_long.yaml where version 5 was not flat at its end): trained in
+# turn, and the file is picked over all the runs (pick_candidate.py, each run's train.out_dir).
 set -eu
 cd "$(dirname "$0")/.."
 CONFIG=${1:?a training config that starts from version 3, e.g. configs/train_comatcher_v5.yaml}
@@ -26,14 +25,12 @@ if [ ! -f "$V3" ]; then  # the shipped file since 51f61fd (the configs' model.in
   git show 51f61fd:groupmatch/weights/comatcher_disk.pt > "$V3.tmp" && mv "$V3.tmp" "$V3"
 fi
 export PYTHONUNBUFFERED=1
-echo "training $(date)"
-.venv/bin/groupmatch train --config "$CONFIG"
-RUNS=("out/training/$TAG/run")
-for MORE in "${@:3}"; do
-  echo "training $MORE $(date)"
-  .venv/bin/groupmatch train --config "$MORE"
+RUNS=()
+for RUN_CONFIG in "$CONFIG" "${@:3}"; do
+  echo "training $RUN_CONFIG $(date)"
+  .venv/bin/groupmatch train --config "$RUN_CONFIG"
   RUNS+=("$(.venv/bin/python -c "from groupmatch.training.config import load_config; \
-print(load_config('$MORE')['train']['out_dir'])")")
+print(load_config('$RUN_CONFIG')['train']['out_dir'])")")
 done
 # the file chosen by the rule docs/models.md sets before the run (curves.pick_step)
 PICK=$(.venv/bin/python benchmarks/pick_candidate.py "${RUNS[@]}")
