@@ -14,8 +14,17 @@ With ``--estimated-above T ...`` also the pass pairs to which the overlap estima
 more (either way) are taken from LightGlue's, one row per T: what a gate above would do, short of
 the passes' other pairs losing those sources from their context.
 
+With ``--pass-sets`` the pass pairs' matches are also made of both runs' (:func:`combined`):
+only the default's that LightGlue has too, and the default's plus LightGlue's on keypoints the
+default leaves free; where in the pass matches a difference lies. With ``--drop SHARE --draws
+K`` a control row: LightGlue's run with SHARE of its pass-pair matches dropped at random, K
+draws (AUC@5 per draw in the last column): how far the mapping moves when a few matches of those
+pairs go and nothing else changes.
+
     .venv/bin/python benchmarks/bench_pair_kinds.py --work out/bench --scenes kangaroo-all \\
         --default disk_comatcher --lightglue disk_lightglue --seeds 0 1 2
+    .venv/bin/python benchmarks/bench_pair_kinds.py --work out/bench --scenes Herz-Jesus-P8 \\
+        --default disk_comatcher_real-d95 --pass-sets --drop 0.02 --draws 10
 """
 
 from __future__ import annotations
@@ -27,11 +36,19 @@ import tempfile
 from pathlib import Path
 
 import h5py
+import numpy as np
 from bench_collections import how_matched
 from bench_sfm_seeds import scene_folder, seed_metrics
 
 from groupmatch.colmap_db import verified_pairs
-from groupmatch.io import find_pair, names_to_pair
+from groupmatch.io import (
+    find_pair,
+    names_to_pair,
+    read_features,
+    read_matches_of_pairs,
+    write_matches,
+)
+from groupmatch.matching import indices_to_matches0
 from groupmatch.pipeline import pair_estimates
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,6 +84,45 @@ def swapped_run(default: Path, lightglue: Path, pairs: list[tuple[str, str]], tm
     return run
 
 
+def combined(ours: tuple, theirs: tuple, rule: str) -> tuple[np.ndarray, np.ndarray]:
+    """One pair's matches from two runs' ((K, 2) indices, (K,) scores), as (indices, scores):
+    "shared" keeps ours that theirs has too; "added" is ours plus each of theirs whose two
+    keypoints ours leaves unmatched (still one-to-one)."""
+    (idx, scores), (other, other_scores) = ours, theirs
+    if rule == "shared":
+        theirs_set = set(map(tuple, other))
+        keep = np.array([tuple(m) in theirs_set for m in idx], bool)
+        return idx[keep], scores[keep]
+    if rule == "added":
+        used0, used1 = set(idx[:, 0]), set(idx[:, 1])
+        free = np.array([i not in used0 and j not in used1 for i, j in other], bool)
+        return (
+            np.concatenate([idx, other[free]]).reshape(-1, 2),
+            np.concatenate([scores, other_scores[free]]),
+        )
+    raise ValueError(f"unknown rule {rule!r}: shared or added")
+
+
+def dropped(idx: np.ndarray, scores: np.ndarray, share: float, rng: np.random.Generator):
+    """(indices, scores) with ``round(share * K)`` of the K matches left out at random."""
+    keep = np.sort(rng.permutation(len(idx))[int(round(share * len(idx))) :])
+    return idx[keep], scores[keep]
+
+
+def rewritten_run(run: Path, matches: dict, tmp: Path) -> Path:
+    """A run folder in ``tmp`` that is ``run`` with the pairs of ``matches`` ({(a, b): (K, 2)
+    indices into a and b, (K,) scores}) stored anew, each with its stored context."""
+    out = run_copy(run, tmp)
+    with h5py.File(out / "matches.h5", "a") as fd:
+        for (a, b), (idx, scores) in matches.items():
+            key, _ = find_pair(fd, a, b)
+            context = fd[key].attrs.get("context")
+            del fd[key]
+            n0 = len(read_features(run / "features.h5", a)["keypoints"])
+            write_matches(fd, a, b, *indices_to_matches0(idx, scores, n0), context)
+    return out
+
+
 def mean_metrics(run: Path, scene: Path, seeds: list[int]) -> dict:
     mean, metrics = seed_metrics(run, scene, seeds)
     return {**mean, "auc5_per_seed": [m["auc5"] for m in metrics], "total": metrics[0]["total"]}
@@ -95,6 +151,9 @@ def main() -> None:
         action="store_true",
         help="map only the two runs and the --estimated-above rows",
     )
+    parser.add_argument("--pass-sets", action="store_true", help="rows of both runs' pass matches")
+    parser.add_argument("--drop", type=float, help="the control: share of LightGlue's pass matches")
+    parser.add_argument("--draws", type=int, default=10, help="random draws of --drop")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     results = []
@@ -146,8 +205,45 @@ def main() -> None:
                     sub = Path(tmp) / str(k)
                     sub.mkdir()
                     rows.insert(-1, (label, swapped_run(default, lightglue, pairs, sub)))
+            our_passes = dict(
+                zip(passes, read_matches_of_pairs(default / "matches.h5", passes), strict=True)
+            )
+            lightglue_passes = dict(
+                zip(passes, read_matches_of_pairs(lightglue / "matches.h5", passes), strict=True)
+            )
+            if args.pass_sets and passes:
+                for rule, label in (
+                    ("shared", "the default's, pass matches only those LightGlue has too"),
+                    ("added", "the default's, pass matches plus LightGlue's on free keypoints"),
+                ):
+                    sets = {p: combined(our_passes[p], lightglue_passes[p], rule) for p in passes}
+                    sub = Path(tmp) / rule
+                    sub.mkdir()
+                    rows.insert(-1, (label, rewritten_run(default, sets, sub)))
             for label, run in rows:
                 m = mean_metrics(run, folder, args.seeds)
+                results.append({"scene": scene, "matches": label, **m})
+                print(f"| {label} | {metric_cells(m, rotation=True)} |", flush=True)
+            if args.drop and passes:
+                draws = []
+                for k in range(args.draws):
+                    rng = np.random.default_rng(k)
+                    sets = {p: dropped(*lightglue_passes[p], args.drop, rng) for p in passes}
+                    sub = Path(tmp) / f"drop{k}"
+                    sub.mkdir()
+                    draws.append(
+                        mean_metrics(rewritten_run(lightglue, sets, sub), folder, args.seeds)
+                    )
+                m = {
+                    k: float(np.mean([d[k] for d in draws]))
+                    for k in draws[0]
+                    if k != "auc5_per_seed"
+                }
+                m |= {"total": draws[0]["total"], "auc5_per_seed": [d["auc5"] for d in draws]}
+                label = (
+                    f"LightGlue's, {args.drop:.0%} of its pass matches dropped at random "
+                    f"({args.draws} draws, AUC@5 sd {np.std(m['auc5_per_seed'], ddof=1):.2f})"
+                )
                 results.append({"scene": scene, "matches": label, **m})
                 print(f"| {label} | {metric_cells(m, rotation=True)} |", flush=True)
     if args.json:

@@ -162,3 +162,62 @@ def test_match_precision_counts_the_pass_pairs_of_any_run(tmp_path, monkeypatch)
                 write_matches(fd, source, target, m0, s0, context)
     assert pass_pairs([tmp_path / "one"]) == {("c", "d")}
     assert pass_pairs([tmp_path / "one", tmp_path / "two"]) == {("c", "d"), ("a", "d")}
+
+
+def test_pair_kinds_combines_two_runs_pass_matches(monkeypatch):
+    """``--pass-sets``: "shared" keeps the default's matches LightGlue has too (with the
+    default's scores); "added" appends LightGlue's whose two keypoints the default leaves free,
+    so the result stays one-to-one. ``--drop``: a share of the matches left out at random."""
+    import numpy as np
+    import pytest
+
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    kinds = load_script("bench_pair_kinds")
+    ours = (np.array([[0, 0], [1, 2], [3, 3]]), np.array([0.9, 0.5, 0.2], np.float32))
+    theirs = (
+        np.array([[0, 0], [1, 1], [2, 2], [4, 5]]),
+        np.array([0.8, 0.7, 0.6, 0.3], np.float32),
+    )
+    idx, scores = kinds.combined(ours, theirs, "shared")
+    assert idx.tolist() == [[0, 0]] and scores.tolist() == [pytest.approx(0.9)]
+    idx, scores = kinds.combined(ours, theirs, "added")  # (1, 1): 1 taken; (2, 2): 2 taken
+    assert idx.tolist() == [[0, 0], [1, 2], [3, 3], [4, 5]]
+    assert scores.tolist() == pytest.approx([0.9, 0.5, 0.2, 0.3])
+    with pytest.raises(ValueError, match="unknown rule 'both'"):
+        kinds.combined(ours, theirs, "both")
+    idx, scores = kinds.dropped(*theirs, 0.5, np.random.default_rng(0))
+    assert len(idx) == 2 and set(map(tuple, idx.tolist())) <= {(0, 0), (1, 1), (2, 2), (4, 5)}
+    kept = {tuple(m): s for m, s in zip(theirs[0].tolist(), theirs[1].tolist(), strict=True)}
+    assert [kept[tuple(m)] for m in idx.tolist()] == pytest.approx(scores.tolist())
+
+
+def test_pair_kinds_rewrites_pairs_in_a_copy_keeping_their_context(tmp_path, monkeypatch):
+    """A rewritten run stores the given matches of a pair (whichever order the run stored it
+    in) with the pair's context, leaves its other pairs and the run itself as they were."""
+    import h5py
+    import numpy as np
+
+    from groupmatch.io import pair_contexts, read_matches, write_features, write_matches
+
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    kinds = load_script("bench_pair_kinds")
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in ("config.yaml", "images.txt"):
+        (run / name).write_text("")
+    with h5py.File(run / "features.h5", "w") as fd:
+        for name in "abc":
+            write_features(fd, name, {"keypoints": np.zeros((4, 2)), "descriptors": np.zeros(
+                (4, 8)), "scores": np.ones(4), "image_size": [8, 8]})  # fmt: skip
+    context = '{"sources": ["b"], "target": "a"}'
+    with h5py.File(run / "matches.h5", "w") as fd:
+        write_matches(fd, "b", "a", np.array([1, -1, -1, -1]), np.array([0.9, 0, 0, 0]), context)
+        write_matches(fd, "a", "c", np.array([0, 1, -1, -1]), np.array([0.8, 0.7, 0, 0]))
+    (tmp_path / "tmp").mkdir()
+    new = {("a", "b"): (np.array([[2, 3], [0, 1]]), np.array([0.6, 0.5], np.float32))}
+    out = kinds.rewritten_run(run, new, tmp_path / "tmp")
+    idx, scores = read_matches(out / "matches.h5", "a", "b")
+    assert sorted(idx.tolist()) == [[0, 1], [2, 3]]
+    assert pair_contexts(out / "matches.h5") == {"a/b": context, "a/c": None}
+    assert read_matches(out / "matches.h5", "a", "c")[0].tolist() == [[0, 0], [1, 1]]
+    assert read_matches(run / "matches.h5", "a", "b")[0].tolist() == [[1, 0]]  # untouched
