@@ -19,12 +19,16 @@ only the default's that LightGlue has too, and the default's plus LightGlue's on
 default leaves free; where in the pass matches a difference lies. With ``--drop SHARE --draws
 K`` a control row: LightGlue's run with SHARE of its pass-pair matches dropped at random, K
 draws (AUC@5 per draw in the last column): how far the mapping moves when a few matches of those
-pairs go and nothing else changes.
+pairs go and nothing else changes. With ``--rematch CONF ...`` (JSON objects of LightGlue
+options) a control row each: LightGlue's run with its pass pairs matched again by LightGlue
+with those options (``{"depth_confidence": -1}``: every layer); pairwise matches as good that
+differ at the margin, and what that alone does to the mapping (``{}`` gives LightGlue's own).
 
     .venv/bin/python benchmarks/bench_pair_kinds.py --work out/bench --scenes kangaroo-all \\
         --default disk_comatcher --lightglue disk_lightglue --seeds 0 1 2
     .venv/bin/python benchmarks/bench_pair_kinds.py --work out/bench --scenes Herz-Jesus-P8 \\
-        --default disk_comatcher_real-d95 --pass-sets --drop 0.02 --draws 10
+        --default disk_comatcher_real-d95 --pass-sets --drop 0.02 --draws 10 \\
+        --rematch '{}' '{"depth_confidence": -1}' '{"width_confidence": -1}'
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ from groupmatch.io import (
     write_matches,
 )
 from groupmatch.matching import indices_to_matches0
+from groupmatch.models.lightglue import load_lightglue, match_pairs_batched
 from groupmatch.pipeline import pair_estimates
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,6 +128,16 @@ def rewritten_run(run: Path, matches: dict, tmp: Path) -> Path:
     return out
 
 
+def rematched(run: Path, pairs: list[tuple[str, str]], conf: dict) -> dict:
+    """{(a, b): (indices, scores)} of ``pairs`` matched again by LightGlue (DISK weights,
+    the CPU) with ``conf`` over its defaults, from the run's features."""
+    model = load_lightglue(None, "cpu", **conf)
+    names = {n for p in pairs for n in p}
+    feats = {n: read_features(run / "features.h5", n) for n in names}
+    found = match_pairs_batched(model, [(feats[a], feats[b]) for a, b in pairs])
+    return dict(zip(pairs, found, strict=True))
+
+
 def mean_metrics(run: Path, scene: Path, seeds: list[int]) -> dict:
     mean, metrics = seed_metrics(run, scene, seeds)
     return {**mean, "auc5_per_seed": [m["auc5"] for m in metrics], "total": metrics[0]["total"]}
@@ -154,6 +169,10 @@ def main() -> None:
     parser.add_argument("--pass-sets", action="store_true", help="rows of both runs' pass matches")
     parser.add_argument("--drop", type=float, help="the control: share of LightGlue's pass matches")
     parser.add_argument("--draws", type=int, default=10, help="random draws of --drop")
+    parser.add_argument(
+        "--rematch", nargs="*", type=json.loads, default=[], metavar="CONF",
+        help="controls: LightGlue's pass pairs matched again with these LightGlue options",
+    )  # fmt: skip
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     results = []
@@ -222,6 +241,14 @@ def main() -> None:
                     rows.insert(-1, (label, rewritten_run(default, sets, sub)))
             for label, run in rows:
                 m = mean_metrics(run, folder, args.seeds)
+                results.append({"scene": scene, "matches": label, **m})
+                print(f"| {label} | {metric_cells(m, rotation=True)} |", flush=True)
+            for conf in args.rematch if passes else []:
+                sub = Path(tmp) / f"rematch{args.rematch.index(conf)}"
+                sub.mkdir()
+                run = rewritten_run(lightglue, rematched(lightglue, passes, conf), sub)
+                m = mean_metrics(run, folder, args.seeds)
+                label = f"LightGlue's, pass pairs matched again with {json.dumps(conf)}"
                 results.append({"scene": scene, "matches": label, **m})
                 print(f"| {label} | {metric_cells(m, rotation=True)} |", flush=True)
             if args.drop and passes:
