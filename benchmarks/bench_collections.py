@@ -42,7 +42,14 @@ settings would redo in part (the pipeline's defaults changed since) is set aside
 as ``<method>.oldN`` and run again from its features (``kept_row``), and a ``-global`` row
 whose run's database is newer than it is run again too.
 
+With ``--seeds 0 1 2`` each pipeline run's matches are also verified and mapped again with
+every seed (seed 0 gives the run's own model back), against the reference: a collection's
+incremental mapping can part one way or another from one seed to the next, and one run each
+does not say how much of a difference between two methods is theirs.
+
     .venv/bin/python benchmarks/bench_collections.py --scenes south-building statue-of-liberty
+    .venv/bin/python benchmarks/bench_collections.py --scenes statue-of-liberty \\
+        --methods default lightglue --seeds 0 1 2
     .venv/bin/python benchmarks/bench_collections.py --scenes south-building --methods ray
 """
 
@@ -57,6 +64,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+from bench_sfm_seeds import seed_metrics
 
 from groupmatch.colmap_db import verified_pairs
 from groupmatch.config import load_config
@@ -407,6 +415,10 @@ def main() -> None:
     parser.add_argument("--pass-min-overlap", type=float, help="the variant's pass gate")
     parser.add_argument("--pass-max-overlap", type=float, help="the variant's gate above")
     parser.add_argument("--suffix", help="the variant's name: default_SUFFIX")
+    parser.add_argument(
+        "--seeds", nargs="*", type=int, default=[],
+        help="the pipeline runs verified and mapped again with each seed (e.g. 0 1 2)",
+    )  # fmt: skip
     args = parser.parse_args()
     if "variant" in args.methods:
         if not args.suffix:
@@ -508,6 +520,34 @@ def main() -> None:
     print()
     print("\n".join(recalls))
     print("\n".join(sides))
+    if args.seeds:
+        seed_table(args, [(sc, mt) for sc, mt, _, _ in rows if is_disk_database(mt)])
+
+
+def seed_table(args, runs: list[tuple[str, str]]) -> None:
+    """``--seeds``: each pipeline run's matches verified and mapped again with every seed
+    (its own cameras; seed 0 is the run's own), against the reference: means and each seed's
+    AUC@5. What one incremental-mapping seed of a collection can and cannot tell apart."""
+    print(f"\nverified and mapped again with seeds {args.seeds}, against the reference (means)")
+    print(
+        "| scene | method | registered | points | rot. err. median (deg) | AUC@5 | AUC@10 "
+        "| AUC@5 per seed | registered per seed |"
+    )
+    print("|" + "---|" * 9)
+    for scene, method in runs:
+        gt, _ = reference(scene)
+        if gt is None or args.first:
+            continue
+        run = args.work / scene / method
+        mean, per_seed = seed_metrics(run, REAL / scene, args.seeds, gt)
+        aucs = " ".join(f"{m['auc5']:.1f}" for m in per_seed)
+        print(
+            f"| {scene} | {method} | {mean['registered']:.1f}/{per_seed[0]['total']} "
+            f"| {mean['num_points3D']:.0f} | {mean['rot_err_median_deg']:.2f} | {mean['auc5']:.1f} "
+            f"| {mean['auc10']:.1f} | {aucs} "
+            f"| {' '.join(str(m['registered']) for m in per_seed)} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

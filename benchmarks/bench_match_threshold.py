@@ -56,9 +56,12 @@ def matched_pairs(run: Path, names: list[str]) -> list[tuple[str, str]]:
     ]
 
 
-def remap(run: Path, scene: Path, threshold: float, seed: int) -> tuple[dict, dict]:
+def remap(
+    run: Path, scene: Path, threshold: float, seed: int, gt: Path | None = None
+) -> tuple[dict, dict]:
     """Verification and mapping of the matches of ``run`` scoring at least ``threshold``, with
-    ``seed``: (database statistics, metrics against the ground truth)."""
+    ``seed``, the run's cameras (one per photo where its config says so): (database
+    statistics, metrics against the ground truth ``gt``, by default ``scene/gt``)."""
     config = load_config(run / "config.yaml")
     names = run.joinpath("images.txt").read_text().split()
     pairs = matched_pairs(run, names)
@@ -77,6 +80,7 @@ def remap(run: Path, scene: Path, threshold: float, seed: int) -> tuple[dict, di
             camera,
             seed=seed,
             max_error=config.verification.max_error,
+            per_image=config.camera.mode == "per_image",
         )
         reconstruct(
             tmp / "database.db",
@@ -88,7 +92,7 @@ def remap(run: Path, scene: Path, threshold: float, seed: int) -> tuple[dict, di
             mapper=config.mapping.mapper,
             num_threads=config.mapping.num_threads,
         )
-        return stats, evaluate(tmp / "sparse" / "0", scene / "gt")
+        return stats, evaluate(tmp / "sparse" / "0", gt or scene / "gt")
 
 
 def main() -> None:

@@ -33,11 +33,13 @@ def scene_folder(work: Path, scene: str) -> Path:
     return scene_dirs(scene, work)[1].parent
 
 
-def seed_metrics(run: Path, scene: Path, seeds: list[int]) -> tuple[dict, list[dict]]:
+def seed_metrics(
+    run: Path, scene: Path, seeds: list[int], gt: Path | None = None
+) -> tuple[dict, list[dict]]:
     """The run's matches (at its score threshold) verified and mapped with each seed: the means
-    of ``MEANS`` and each seed's metrics."""
+    of ``MEANS`` and each seed's metrics (against ``gt``, by default ``scene/gt``)."""
     threshold = load_config(run / "config.yaml").matcher.filter_threshold
-    metrics = [remap(run, scene, threshold, seed)[1] for seed in seeds]
+    metrics = [remap(run, scene, threshold, seed, gt)[1] for seed in seeds]
     return {k: float(np.mean([m[k] for m in metrics])) for k in MEANS}, metrics
 
 

@@ -16,6 +16,10 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def load_script(name: str):
+    """A benchmark script as a module; its folder on the path, as when it runs (the scripts
+    import each other)."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
     spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -138,7 +142,7 @@ def test_match_precision_fails_when_a_method_has_no_run(tmp_path):
     )
 
 
-def test_match_precision_counts_the_pass_pairs_of_any_run(tmp_path, monkeypatch):
+def test_match_precision_counts_the_pass_pairs_of_any_run(tmp_path):
     """``--passes``: the pairs a CoMatcher pass matched (their context names sources) in any of
     the runs, as ``pairs.txt`` orders them; intra-group and pairwise pairs are left out."""
     import h5py
@@ -146,7 +150,6 @@ def test_match_precision_counts_the_pass_pairs_of_any_run(tmp_path, monkeypatch)
 
     from groupmatch.io import write_matches, write_pairs
 
-    monkeypatch.syspath_prepend(str(BENCHMARKS))
     pass_pairs = load_script("bench_match_precision").pass_pairs
     m0, s0 = np.array([0, -1]), np.array([0.9, 0.0])
     stored = {  # run: (source, target, context) as the pipeline writes them
@@ -164,14 +167,13 @@ def test_match_precision_counts_the_pass_pairs_of_any_run(tmp_path, monkeypatch)
     assert pass_pairs([tmp_path / "one", tmp_path / "two"]) == {("c", "d"), ("a", "d")}
 
 
-def test_pair_kinds_combines_two_runs_pass_matches(monkeypatch):
+def test_pair_kinds_combines_two_runs_pass_matches():
     """``--pass-sets``: "shared" keeps the default's matches LightGlue has too (with the
     default's scores); "added" appends LightGlue's whose two keypoints the default leaves free,
     so the result stays one-to-one. ``--drop``: a share of the matches left out at random."""
     import numpy as np
     import pytest
 
-    monkeypatch.syspath_prepend(str(BENCHMARKS))
     kinds = load_script("bench_pair_kinds")
     ours = (np.array([[0, 0], [1, 2], [3, 3]]), np.array([0.9, 0.5, 0.2], np.float32))
     theirs = (
@@ -191,7 +193,7 @@ def test_pair_kinds_combines_two_runs_pass_matches(monkeypatch):
     assert [kept[tuple(m)] for m in idx.tolist()] == pytest.approx(scores.tolist())
 
 
-def test_pair_kinds_rewrites_pairs_in_a_copy_keeping_their_context(tmp_path, monkeypatch):
+def test_pair_kinds_rewrites_pairs_in_a_copy_keeping_their_context(tmp_path):
     """A rewritten run stores the given matches of a pair (whichever order the run stored it
     in) with the pair's context, leaves its other pairs and the run itself as they were."""
     import h5py
@@ -199,7 +201,6 @@ def test_pair_kinds_rewrites_pairs_in_a_copy_keeping_their_context(tmp_path, mon
 
     from groupmatch.io import pair_contexts, read_matches, write_features, write_matches
 
-    monkeypatch.syspath_prepend(str(BENCHMARKS))
     kinds = load_script("bench_pair_kinds")
     run = tmp_path / "run"
     run.mkdir()

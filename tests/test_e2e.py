@@ -2,6 +2,8 @@
 
 import json
 import struct
+import sys
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -10,6 +12,7 @@ from click.testing import CliRunner
 from conftest import pair_estimates
 from scipy.stats import spearmanr
 
+from groupmatch.config import load_config
 from groupmatch.evaluate import model_covisibility
 from groupmatch.text import plural
 from groupmatch_cli.main import main
@@ -190,6 +193,15 @@ def test_per_image_cameras(synth_scene, tmp_path):
     assert len(set(np.round(focals, 3))) == len(focals)  # refined apart
     metrics = evaluate(out / "sparse" / "0", synth_scene / "gt")
     assert metrics["rot_err_median_deg"] < 1.0
+    # the benchmarks' verification and mapping again (bench_match_threshold.remap, with the
+    # run's seed) builds the run's own database, one camera per photo, so the same model
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_match_threshold import remap
+
+    threshold = load_config(out / "config.yaml").matcher.filter_threshold
+    again = remap(out, synth_scene, threshold, seed=0)[1]
+    keys = ("registered", "num_points3D", "mean_track_length", "rot_err_median_deg", "auc5")
+    assert {k: again[k] for k in keys} == pytest.approx({k: metrics[k] for k in keys})
 
 
 def test_fountain_with_true_intrinsics(fountain, tmp_path):
