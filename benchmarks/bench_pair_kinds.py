@@ -243,8 +243,8 @@ def main() -> None:
                 m = mean_metrics(run, folder, args.seeds)
                 results.append({"scene": scene, "matches": label, **m})
                 print(f"| {label} | {metric_cells(m, rotation=True)} |", flush=True)
-            for conf in args.rematch if passes else []:
-                sub = Path(tmp) / f"rematch{args.rematch.index(conf)}"
+            for k, conf in enumerate(args.rematch if passes else []):
+                sub = Path(tmp) / f"rematch{k}"
                 sub.mkdir()
                 run = rewritten_run(lightglue, rematched(lightglue, passes, conf), sub)
                 m = mean_metrics(run, folder, args.seeds)
