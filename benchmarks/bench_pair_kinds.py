@@ -118,12 +118,12 @@ def rewritten_run(run: Path, matches: dict, tmp: Path) -> Path:
     """A run folder in ``tmp`` that is ``run`` with the pairs of ``matches`` ({(a, b): (K, 2)
     indices into a and b, (K,) scores}) stored anew, each with its stored context."""
     out = run_copy(run, tmp)
-    with h5py.File(out / "matches.h5", "a") as fd:
+    with h5py.File(run / "features.h5") as feats, h5py.File(out / "matches.h5", "a") as fd:
         for (a, b), (idx, scores) in matches.items():
             key, _ = find_pair(fd, a, b)
             context = fd[key].attrs.get("context")
             del fd[key]
-            n0 = len(read_features(run / "features.h5", a)["keypoints"])
+            n0 = feats[a]["keypoints"].shape[0]
             write_matches(fd, a, b, *indices_to_matches0(idx, scores, n0), context)
     return out
 
