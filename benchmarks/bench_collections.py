@@ -534,8 +534,9 @@ def seed_table(args, runs: list[tuple[str, str]]) -> None:
         "| AUC@5 per seed | registered per seed |"
     )
     print("|" + "---|" * 9)
+    references = {scene: reference(scene)[0] for scene in {scene for scene, _ in runs}}
     for scene, method in runs:
-        gt, _ = reference(scene)
+        gt = references[scene]
         if gt is None or args.first:
             continue
         run = args.work / scene / method
