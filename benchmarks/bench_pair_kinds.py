@@ -77,16 +77,9 @@ def run_copy(run: Path, tmp: Path) -> Path:
 
 def swapped_run(default: Path, lightglue: Path, pairs: list[tuple[str, str]], tmp: Path) -> Path:
     """A run folder in ``tmp`` that is ``default`` with the matches of ``pairs`` replaced by
-    ``lightglue``'s (stored as LightGlue stored them)."""
-    run = run_copy(default, tmp)
-    with h5py.File(run / "matches.h5", "a") as out, h5py.File(lightglue / "matches.h5") as src:
-        for a, b in pairs:
-            found = find_pair(out, a, b)
-            if found is not None:
-                del out[found[0]]
-            key, _ = find_pair(src, a, b)
-            src.copy(src[key], out, name=key)  # its own order: readers take either
-    return run
+    ``lightglue``'s."""
+    found = read_matches_of_pairs(lightglue / "matches.h5", pairs)
+    return rewritten_run(default, dict(zip(pairs, found, strict=True)), tmp)
 
 
 def combined(ours: tuple, theirs: tuple, rule: str) -> tuple[np.ndarray, np.ndarray]:
