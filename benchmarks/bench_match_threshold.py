@@ -24,8 +24,8 @@ import numpy as np
 from groupmatch.colmap_db import build_database, parse_camera
 from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate
-from groupmatch.io import list_pairs_in_matches, names_to_pair
 from groupmatch.mapping import reconstruct
+from groupmatch.pipeline import run_pairs
 
 MEANS = ("num_points3D", "mean_track_length", "auc5", "auc10")
 
@@ -44,18 +44,6 @@ def filtered_matches(src: Path, dst: Path, threshold: float) -> None:
         fin.visititems(copy)
 
 
-def matched_pairs(run: Path, names: list[str]) -> list[tuple[str, str]]:
-    """Every pair that ``run/matches.h5`` holds, in name order: pairs.txt's pairs, and for the
-    groupwise matcher the member pairs of its groups, which connecting matches as well."""
-    keys = list_pairs_in_matches(run / "matches.h5")
-    return [
-        (a, b)
-        for i, a in enumerate(names)
-        for b in names[i + 1 :]
-        if names_to_pair(a, b) in keys or names_to_pair(b, a) in keys
-    ]
-
-
 def remap(
     run: Path, scene: Path, threshold: float, seed: int, gt: Path | None = None
 ) -> tuple[dict, dict]:
@@ -64,7 +52,7 @@ def remap(
     statistics, metrics against the ground truth ``gt``, by default ``scene/gt``)."""
     config = load_config(run / "config.yaml")
     names = run.joinpath("images.txt").read_text().split()
-    pairs = matched_pairs(run, names)
+    pairs = run_pairs(run)  # the run's own order and directions: seed 0 is its own model
     camera = parse_camera(config.camera.model, config.camera.params)
     images = scene / "images"
     with tempfile.TemporaryDirectory() as tmp:
@@ -103,8 +91,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", help="default: the run's seed")
     args = parser.parse_args()
     seeds = args.seeds or [load_config(args.run / "config.yaml").seed]
-    names = args.run.joinpath("images.txt").read_text().split()
-    pairs = len(matched_pairs(args.run, names))
+    pairs = len(run_pairs(args.run))
     print(f"{args.run}: {pairs} pairs, seeds {seeds}; means over the seeds")
     print(
         "| min score | inlier matches | registered | 3D points | track length | AUC@5 | AUC@10 "

@@ -69,8 +69,17 @@ def run_copy(run: Path, tmp: Path) -> Path:
     change."""
     out = tmp / "run"
     out.mkdir()
-    for name in ("config.yaml", "images.txt", "features.h5"):
-        (out / name).symlink_to((run / name).resolve())
+    # and what gives its pairs' order and directions (pipeline.run_pairs)
+    for name in (
+        "config.yaml",
+        "images.txt",
+        "features.h5",
+        "pairs.txt",
+        "groups.json",
+        "overlap.npy",
+    ):
+        if (run / name).exists():
+            (out / name).symlink_to((run / name).resolve())
     shutil.copyfile(run / "matches.h5", out / "matches.h5")
     return out
 

@@ -420,6 +420,30 @@ def matching_schedule(
     return make_schedule([[index[n] for n in g] for g in groups], edges, in_passes)
 
 
+def groupwise_pairs(groups: list[list[str]], schedule, names: list[str]) -> list[tuple[str, str]]:
+    """Every pair a groupwise run matched, in the order and direction it verifies them: the
+    member pairs of each group (connecting matches every one, co-visible or not), then the
+    passes' pairs, then the pairwise rest (``schedule`` over indices into ``names``)."""
+    intra = [(a, b) for g in groups for i, a in enumerate(g) for b in g[i + 1 :]]
+    cross = [p for ps in schedule.passes for p in ps.pairs] + schedule.pairwise
+    return intra + [(names[a], names[b]) for a, b in cross]
+
+
+def run_pairs(out_dir: Path) -> list[tuple[str, str]]:
+    """The pairs a finished run in ``out_dir`` verified, in its order and direction (a pair's
+    RANSAC samples depend on which image comes first, so another direction is another
+    verification): pairs.txt for a pairwise matcher; for the groupwise one
+    :func:`groupwise_pairs` of its groups.json and schedule."""
+    names = (out_dir / "images.txt").read_text(encoding="utf-8").split()
+    config = load_config(out_dir / "config.yaml")
+    pairs = read_pairs(out_dir / "pairs.txt")
+    if config.matcher.type != "comatcher":
+        return pairs
+    groups = stage_grouping(out_dir, names, config)
+    schedule = matching_schedule(out_dir, names, groups, pairs, config)
+    return groupwise_pairs(groups, schedule, names)
+
+
 def group_size_histogram(groups) -> dict[str, int]:
     """{size: number of groups of that size}, sizes as strings (JSON keys), ascending."""
     sizes = Counter(len(g) for g in groups)
@@ -682,15 +706,12 @@ def _run_stages(
                 covisible=read_overlap(out_dir) if config.matcher.rematch_below else None,
             )
         cache.keep_only(set())
-        # connecting matched every member pair of a group, co-visible or not
-        intra = [(a, b) for g in groups for i, a in enumerate(g) for b in g[i + 1 :]]
-        cross = [p for ps in schedule.passes for p in ps.pairs] + schedule.pairwise
-        matched = intra + [(names[a], names[b]) for a, b in cross]
+        matched = groupwise_pairs(groups, schedule, names)
         counts = {
             "groups": len(groups),
             "group_sizes": group_size_histogram(groups),
             **schedule_stats(schedule),
-            "intra_pairs": len(intra),
+            "intra_pairs": sum(len(g) * (len(g) - 1) // 2 for g in groups),
             # what this run computed: less than the above when it kept an earlier run's work
             "groups_connected": connected,
             "passes_run": run_counts["passes_run"],

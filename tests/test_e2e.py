@@ -14,6 +14,7 @@ from scipy.stats import spearmanr
 
 from groupmatch.config import load_config
 from groupmatch.evaluate import model_covisibility
+from groupmatch.pipeline import run_pairs
 from groupmatch.text import plural
 from groupmatch_cli.main import main
 
@@ -28,6 +29,16 @@ def cli(*args):
 
 def evaluate(model, gt):
     return json.loads(cli("evaluate", model, "--gt", gt, "--json").output)
+
+
+def remap_run(out: Path, scene: Path) -> dict:
+    """The metrics of ``bench_match_threshold.remap``: the run in ``out`` verified and mapped
+    again with its seed and threshold, against ``scene/gt``."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_match_threshold import remap
+
+    config = load_config(out / "config.yaml")
+    return remap(out, scene, config.matcher.filter_threshold, seed=config.seed)[1]
 
 
 @pytest.mark.parametrize("method", ["sift+nn", "disk+comatcher"])
@@ -100,6 +111,14 @@ def test_fountain_sample_runs_groupwise(sample_fountain, tmp_path):
     metrics = evaluate(out / "sparse" / "0", sample_fountain / "gt")
     assert metrics["registered"] == 11
     assert metrics["rot_err_median_deg"] < 0.3
+    # the benchmarks' verification and mapping again (bench_match_threshold.remap, the run's
+    # seed) verifies its pairs in the run's directions, passes' sources after their target in
+    # name order included, so it builds the run's own model
+    index = {n: i for i, n in enumerate((out / "images.txt").read_text().split())}
+    assert any(index[a] > index[b] for a, b in run_pairs(out))
+    again = remap_run(out, sample_fountain)
+    keys = ("registered", "num_points3D", "mean_track_length", "rot_err_median_deg", "auc5")
+    assert {k: again[k] for k in keys} == pytest.approx({k: metrics[k] for k in keys})
     # the overlap estimate against the D2-Net overlap of the model it led to
     names = (out / "images.txt").read_text().split()
     estimate = np.load(out / "overlap.npy")
@@ -195,11 +214,7 @@ def test_per_image_cameras(synth_scene, tmp_path):
     assert metrics["rot_err_median_deg"] < 1.0
     # the benchmarks' verification and mapping again (bench_match_threshold.remap, with the
     # run's seed) builds the run's own database, one camera per photo, so the same model
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from bench_match_threshold import remap
-
-    threshold = load_config(out / "config.yaml").matcher.filter_threshold
-    again = remap(out, synth_scene, threshold, seed=0)[1]
+    again = remap_run(out, synth_scene)
     keys = ("registered", "num_points3D", "mean_track_length", "rot_err_median_deg", "auc5")
     assert {k: again[k] for k in keys} == pytest.approx({k: metrics[k] for k in keys})
 

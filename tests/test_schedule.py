@@ -3,6 +3,7 @@ import itertools
 import numpy as np
 import pytest
 
+from groupmatch.pipeline import groupwise_pairs
 from groupmatch.schedule import Pass, make_schedule, schedule_stats
 
 
@@ -111,3 +112,23 @@ def test_covisible_edges_keep_the_pairs_the_estimate_gives_enough_either_way():
     assert covisible_edges(edges, overlap, 0.1, 0.25) == [(1, 2), (2, 1)]
     assert covisible_edges(edges, overlap, 0.0, 0.3) == edges
     assert covisible_edges(edges, overlap, 0.0, 0.05) == [(0, 2)]
+
+
+def test_groupwise_pairs_keep_the_runs_order_and_directions():
+    """What verification gets from a groupwise run: every member pair of each group (co-visible
+    or not), then each pass's (source, target) pairs, sources later in name order than their
+    target included, then the pairwise rest."""
+    names = ["a", "b", "c", "d", "e"]
+    groups = [["a"], ["b", "c", "d"], ["e"]]
+    edges = [(0, 1), (0, 2), (0, 3), (1, 2), (0, 4)]  # b-d and c-d are not edges
+    schedule = make_schedule([[0], [1, 2, 3], [4]], edges)
+    assert schedule.passes == [Pass(1, (1, 2, 3), 0)]  # the larger side as sources
+    assert groupwise_pairs(groups, schedule, names) == [
+        ("b", "c"),
+        ("b", "d"),
+        ("c", "d"),
+        ("b", "a"),
+        ("c", "a"),
+        ("d", "a"),
+        ("a", "e"),
+    ]
