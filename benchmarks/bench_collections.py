@@ -70,10 +70,9 @@ from groupmatch.colmap_db import verified_pairs
 from groupmatch.config import load_config
 from groupmatch.evaluate import evaluate, model_covisibility, poses, vector_angle_deg
 from groupmatch.grouping import read_names
-from groupmatch.io import read_pairs
 from groupmatch.mapping import mapper_options, model_stats
 from groupmatch.mapping import reconstruct as map_database
-from groupmatch.pipeline import matching_schedule, reconstruct, stage_grouping, start_from_features
+from groupmatch.pipeline import reconstruct, run_schedule, start_from_features
 from groupmatch.reference import REFERENCE, read_reference
 from groupmatch.stages import StageRecords, peak_memory_mb, reset_peak_memory, stage_settings
 
@@ -356,10 +355,7 @@ def how_matched(out: Path) -> dict[tuple[str, str], str]:
     """How a default run in ``out`` matched each of its pairs (names sorted): "in a group"
     (connecting's LightGlue), "pass of k" (a CoMatcher pass of k sources) or "pairwise"; its
     schedule rebuilt from groups.json and pairs.txt as the pipeline builds it."""
-    names = (out / "images.txt").read_text().split()
-    config = load_config(out / "config.yaml")  # the run's own (matcher.pass_min/max_overlap)
-    groups = stage_grouping(out, names, config)  # its groups.json, in the run's order
-    schedule = matching_schedule(out, names, groups, read_pairs(out / "pairs.txt"), config)
+    names, _, schedule = run_schedule(out)  # with the run's own gates
     kinds = {p: "in a group" for pairs in schedule.intra.values() for p in pairs}
     kinds |= {p: f"pass of {len(q.sources)}" for q in schedule.passes for p in q.pairs}
     kinds |= {p: "pairwise" for p in schedule.pairwise}

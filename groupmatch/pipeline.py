@@ -429,18 +429,24 @@ def groupwise_pairs(groups: list[list[str]], schedule, names: list[str]) -> list
     return intra + [(names[a], names[b]) for a, b in cross]
 
 
+def run_schedule(out_dir: Path):
+    """A finished groupwise run's (names, groups, matching schedule), rebuilt from its
+    images.txt, groups.json, pairs.txt and overlap.npy with its own config.yaml (the gates)."""
+    names = (out_dir / "images.txt").read_text(encoding="utf-8").split()
+    config = load_config(out_dir / "config.yaml")
+    groups = stage_grouping(out_dir, names, config)
+    pairs = read_pairs(out_dir / "pairs.txt")
+    return names, groups, matching_schedule(out_dir, names, groups, pairs, config)
+
+
 def run_pairs(out_dir: Path) -> list[tuple[str, str]]:
     """The pairs a finished run in ``out_dir`` verified, in its order and direction (a pair's
     RANSAC samples depend on which image comes first, so another direction is another
     verification): pairs.txt for a pairwise matcher; for the groupwise one
-    :func:`groupwise_pairs` of its groups.json and schedule."""
-    names = (out_dir / "images.txt").read_text(encoding="utf-8").split()
-    config = load_config(out_dir / "config.yaml")
-    pairs = read_pairs(out_dir / "pairs.txt")
-    if config.matcher.type != "comatcher":
-        return pairs
-    groups = stage_grouping(out_dir, names, config)
-    schedule = matching_schedule(out_dir, names, groups, pairs, config)
+    :func:`groupwise_pairs` of its :func:`run_schedule`."""
+    if load_config(out_dir / "config.yaml").matcher.type != "comatcher":
+        return read_pairs(out_dir / "pairs.txt")
+    names, groups, schedule = run_schedule(out_dir)
     return groupwise_pairs(groups, schedule, names)
 
 
