@@ -429,11 +429,12 @@ def groupwise_pairs(groups: list[list[str]], schedule, names: list[str]) -> list
     return intra + [(names[a], names[b]) for a, b in cross]
 
 
-def run_schedule(out_dir: Path):
+def run_schedule(out_dir: Path, config: Config | None = None):
     """A finished groupwise run's (names, groups, matching schedule), rebuilt from its
-    images.txt, groups.json, pairs.txt and overlap.npy with its own config.yaml (the gates)."""
+    images.txt, groups.json, pairs.txt and overlap.npy with its own config.yaml (the gates;
+    ``config``: that file, read already)."""
     names = (out_dir / "images.txt").read_text(encoding="utf-8").split()
-    config = load_config(out_dir / "config.yaml")
+    config = config or load_config(out_dir / "config.yaml")
     groups = stage_grouping(out_dir, names, config)
     pairs = read_pairs(out_dir / "pairs.txt")
     return names, groups, matching_schedule(out_dir, names, groups, pairs, config)
@@ -444,9 +445,10 @@ def run_pairs(out_dir: Path) -> list[tuple[str, str]]:
     RANSAC samples depend on which image comes first, so another direction is another
     verification): pairs.txt for a pairwise matcher; for the groupwise one
     :func:`groupwise_pairs` of its :func:`run_schedule`."""
-    if load_config(out_dir / "config.yaml").matcher.type != "comatcher":
+    config = load_config(out_dir / "config.yaml")
+    if config.matcher.type != "comatcher":
         return read_pairs(out_dir / "pairs.txt")
-    names, groups, schedule = run_schedule(out_dir)
+    names, groups, schedule = run_schedule(out_dir, config)
     return groupwise_pairs(groups, schedule, names)
 
 

@@ -34,7 +34,9 @@ def evaluate(model, gt):
 def remap_run(out: Path, scene: Path) -> dict:
     """The metrics of ``bench_match_threshold.remap``: the run in ``out`` verified and mapped
     again with its seed and threshold, against ``scene/gt``."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    benchmarks = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    if benchmarks not in sys.path:
+        sys.path.insert(0, benchmarks)
     from bench_match_threshold import remap
 
     config = load_config(out / "config.yaml")
@@ -114,13 +116,13 @@ def test_fountain_sample_runs_groupwise(sample_fountain, tmp_path):
     # the benchmarks' verification and mapping again (bench_match_threshold.remap, the run's
     # seed) verifies its pairs in the run's directions, passes' sources after their target in
     # name order included, so it builds the run's own model
-    index = {n: i for i, n in enumerate((out / "images.txt").read_text().split())}
+    names = (out / "images.txt").read_text().split()
+    index = {n: i for i, n in enumerate(names)}
     assert any(index[a] > index[b] for a, b in run_pairs(out))
     again = remap_run(out, sample_fountain)
     keys = ("registered", "num_points3D", "mean_track_length", "rot_err_median_deg", "auc5")
     assert {k: again[k] for k in keys} == pytest.approx({k: metrics[k] for k in keys})
     # the overlap estimate against the D2-Net overlap of the model it led to
-    names = (out / "images.txt").read_text().split()
     estimate = np.load(out / "overlap.npy")
     reference = model_covisibility(out / "sparse" / "0", names)
     iu = np.triu_indices(len(names), 1)
