@@ -527,9 +527,9 @@ def seed_table(args, runs: list[tuple[str, str]]) -> None:
     print(f"\nverified and mapped again with seeds {args.seeds}, against the reference (means)")
     print(
         "| scene | method | registered | points | rot. err. median (deg) | AUC@5 | AUC@10 "
-        "| AUC@5 per seed | registered per seed |"
+        "| AUC@5 per seed | registered per seed | above 30 deg per seed |"
     )
-    print("|" + "---|" * 9)
+    print("|" + "---|" * 10)
     references = {scene: reference(scene)[0] for scene in {scene for scene, _ in runs}}
     for scene, method in runs:
         gt = references[scene]
@@ -542,7 +542,8 @@ def seed_table(args, runs: list[tuple[str, str]]) -> None:
             f"| {scene} | {method} | {mean['registered']:.1f}/{per_seed[0]['total']} "
             f"| {mean['num_points3D']:.0f} | {mean['rot_err_median_deg']:.2f} | {mean['auc5']:.1f} "
             f"| {mean['auc10']:.1f} | {aucs} "
-            f"| {' '.join(str(m['registered']) for m in per_seed)} |",
+            f"| {' '.join(str(m['registered']) for m in per_seed)} "
+            f"| {' '.join(str(m.get('rot_err_above_30deg', '-')) for m in per_seed)} |",
             flush=True,
         )
 

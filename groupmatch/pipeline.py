@@ -474,16 +474,17 @@ def matched_by(summary: dict) -> str:
 def many_cameras_advice(num_images: int, num_cameras: int, per_image: bool) -> str | None:
     """The warning for a groupwise run on what looks like internet photos (one camera per
     image asked for, or at least 5 cameras and one for every 4 images or fewer), else None:
-    there the default is behind pairwise LightGlue (docs/benchmarks.md, statue-of-liberty).
+    there the default is not ahead of pairwise LightGlue and costs more (docs/benchmarks.md,
+    statue-of-liberty).
     A capture with one or a few cameras, or a video, gets none."""
     if not (per_image or (num_cameras >= 5 and 4 * num_cameras >= num_images)):
         return None
     cameras = "one camera per photo" if per_image else f"{num_cameras} cameras"
     return (
         f"{cameras} for {plural(num_images, 'photo')}, as internet photos have: on such "
-        "collections the groupwise default is behind pairwise matching today (a statue: "
-        "AUC@5 22.1 against 28.1 over three seeds, docs/benchmarks.md); --matcher lightglue is "
-        "the safer choice"
+        "collections the groupwise default is not ahead of pairwise matching today (a statue: "
+        "AUC@5 28.6 against 28.1 over three seeds, each method's seeds ranging 19-34, "
+        "docs/benchmarks.md); --matcher lightglue does as well for less matching time"
     )
 
 

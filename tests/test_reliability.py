@@ -365,8 +365,9 @@ def test_many_cameras_advise_pairwise_matching():
     pairwise; a capture with one or a few cameras does not."""
     assert many_cameras_advice(135, 120, False) == (
         "120 cameras for 135 photos, as internet photos have: on such collections the groupwise "
-        "default is behind pairwise matching today (a statue: AUC@5 22.1 against 28.1 over "
-        "three seeds, docs/benchmarks.md); --matcher lightglue is the safer choice"
+        "default is not ahead of pairwise matching today (a statue: AUC@5 28.6 against 28.1 over "
+        "three seeds, each method's seeds ranging 19-34, docs/benchmarks.md); --matcher lightglue "
+        "does as well for less matching time"
     )
     assert many_cameras_advice(12, 1, True).startswith("one camera per photo for 12 photos,")
     assert many_cameras_advice(20, 5, False) is not None  # 5 cameras, one per 4 photos
