@@ -205,7 +205,8 @@ def test_pass_gates_match_the_pairs_outside_them_pairwise(eight_images, tmp_path
 
 def test_one_camera_per_photo_gets_the_advice_to_match_pairwise(eight_images, tmp_path, one_thread):
     """A groupwise run on what looks like internet photos says, once, that pairwise matching
-    is ahead there (pipeline.many_cameras_advice; the one-camera runs above do not)."""
+    does as well there for less (pipeline.many_cameras_advice; the one-camera runs above do
+    not)."""
     settings = {"features": {"type": "disk", "max_keypoints": 256}, "camera": {"mode": "per_image"}}
     out = tmp_path / "out"
     summary = groupmatch.reconstruct(eight_images, out, _config_of(settings), progress=False)
