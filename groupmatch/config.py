@@ -92,8 +92,9 @@ class MatcherConfig:
     # larger way) is matched by LightGlue on its own too (1: off): such easy pairs gain nothing
     # from a pass's other sources and lose matches to them, so the passes keep the hard middle.
     # Chosen on the tuning split (docs/pipeline.md, "Matching schedule"; three seeds): 0.4
-    # against off gives kangaroo-all 82.92 against 81.70 AUC@5, milk-all 91.60 against 91.61,
-    # kangaroo-wide 81.34 against 80.24, milk-wide 86.23 against 86.18
+    # against off gives kangaroo-all 82.92 against 81.70 AUC@5, milk-all 91.60 against 91.61
+    # (that run verified in name order, no longer on disk), kangaroo-wide 81.34 against 80.24,
+    # milk-wide 86.23 against 86.18
     pass_max_overlap: float = 0.4
 
 
